@@ -1,0 +1,38 @@
+# Fresh-machine entry points. `make demo` and `make test` each create .venv, install the CPU build of
+# torch 2.13.0 and this package (building the C++ ops), then run.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.flowdepth-installed
+EXTRAS ?= test,triton
+
+.PHONY: install demo test test-fast bench lint clean
+
+$(STAMP): pyproject.toml setup.py $(wildcard csrc/*.cpp csrc/*/*.cpp csrc/*/*.h)
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
+	# torch first and pinned: a plain `torch` requirement would pull a multi-GB CUDA build.
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	# No build isolation: an isolated build env would fetch its own torch to compile against.
+	$(BIN)/python -m pip install --quiet --no-build-isolation -e ".[$(EXTRAS)]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/flowdepth demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest tests benchmarks -q --benchmark-disable
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest tests -q -m "not slow"
+
+bench: $(STAMP)
+	$(BIN)/python -m pytest benchmarks --benchmark-only
+
+lint:
+	ruff format --check . && ruff check .
+
+clean:
+	rm -rf build *.egg-info flowdepth_ops/_C*.so

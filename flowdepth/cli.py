@@ -1,0 +1,184 @@
+"""The ``flowdepth`` command line: each subcommand is a thin call into the packages.
+
+Errors a user can fix (a wrong path, a bad argument) are printed as one line; ``--debug``
+shows the full traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+
+class UserError(Exception):
+    """An error caused by the user's input, printed without a traceback."""
+
+
+def _add_generate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("generate", help="render the synthetic driving dataset (KITTI layouts)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--sequences", type=int, default=None, help="number of sequences")
+    p.add_argument("--frames", type=int, default=None, help="frames per sequence")
+    p.add_argument("--moving-objects", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.set_defaults(func=_run_generate)
+
+
+def _run_generate(args: argparse.Namespace) -> None:
+    from .apps.generate import generate
+
+    generate(
+        args.out,
+        height=args.height,
+        width=args.width,
+        num_sequences=args.sequences,
+        frames_per_sequence=args.frames,
+        num_moving_objects=args.moving_objects,
+        seed=args.seed,
+    )
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="3-stage training (see flowdepth.train)", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> None:
+    from .train import main as train_main
+
+    train_main(args.rest)
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="depth (Eigen) and flow (KITTI devkit) metrics of a checkpoint")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="dataset root written by `flowdepth generate` or KITTI")
+    p.add_argument("--out", default=None, help="folder for metrics.json / metrics.md")
+    p.add_argument("--no-median-scaling", action="store_true")
+    p.add_argument("--max-images", type=int, default=None)
+    p.set_defaults(func=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> None:
+    from .apps.evaluation import evaluate_checkpoint
+
+    evaluate_checkpoint(
+        args.checkpoint,
+        args.data,
+        out_dir=args.out,
+        median_scaling=not args.no_median_scaling,
+        max_images=args.max_images,
+    )
+
+
+def _add_predict(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("predict", help="depth + flow for an image pair or a folder of frames")
+    p.add_argument("inputs", nargs="+", help="two images, or one folder of consecutive frames")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_run_predict)
+
+
+def _run_predict(args: argparse.Namespace) -> None:
+    from .apps.predict import predict_paths
+
+    predict_paths(args.inputs, args.checkpoint, args.out)
+
+
+def _add_params(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("params", help="parameter counts of variants I-VI beside the paper's")
+    p.set_defaults(func=_run_params)
+
+
+def _run_params(args: argparse.Namespace) -> None:
+    from .apps.params import print_parameter_table
+
+    print_parameter_table()
+
+
+def _add_ablation(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ablation", help="train and evaluate variants I-VI with one budget (Table I)")
+    p.add_argument("--out", default="ablation_output")
+    p.add_argument("--quick", action="store_true", help="a few minutes instead of ~45")
+    p.add_argument("--variants", default="I,II,III,IV,V,VI")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps per stage")
+    p.set_defaults(func=_run_ablation)
+
+
+def _run_ablation(args: argparse.Namespace) -> None:
+    from .apps.ablation import run_ablation
+
+    run_ablation(args.out, quick=args.quick, variants=args.variants.split(","), steps=args.steps)
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="synthetic data -> 3-stage training -> evaluation -> PNGs")
+    p.add_argument("--out", default="demo_output")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps per stage")
+    p.add_argument("--threads", type=int, default=None)
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> None:
+    from .apps.demo import run_demo
+
+    run_demo(args.out, steps=args.steps, threads=args.threads)
+
+
+def _add_benchmark(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("benchmark", help="run the op benchmarks and print the table")
+    p.add_argument("--quick", action="store_true")
+    p.set_defaults(func=_run_benchmark)
+
+
+def _run_benchmark(args: argparse.Namespace) -> None:
+    from .apps.benchmark import run_benchmarks
+
+    run_benchmarks(quick=args.quick)
+
+
+SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
+    _add_generate,
+    _add_train,
+    _add_evaluate,
+    _add_predict,
+    _add_params,
+    _add_ablation,
+    _add_demo,
+    _add_benchmark,
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flowdepth", description="Joint monocular depth and optical flow (D2F/F2D/dual-head/EMA)."
+    )
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except KeyboardInterrupt:
+        print("flowdepth: interrupted", file=sys.stderr)
+        return 130
+    except (UserError, OSError, ValueError) as error:
+        if args.debug:
+            raise
+        print(f"flowdepth {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
