@@ -1,0 +1,34 @@
+"""Argument checks shared by the loss functions; each error names the offending argument."""
+
+from __future__ import annotations
+
+import torch
+
+
+def check_4d(name: str, tensor: torch.Tensor, channels: int | None = None) -> None:
+    """Require a (B, C, H, W) tensor, optionally with ``channels`` channels."""
+    if not isinstance(tensor, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
+    if tensor.dim() != 4 or (channels is not None and tensor.shape[1] != channels):
+        want = f"(B, {channels}, H, W)" if channels is not None else "(B, C, H, W)"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(tensor.shape)}")
+
+
+def check_image_pair(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> None:
+    """Require two 4D tensors of the same shape."""
+    check_4d(name_a, a)
+    check_4d(name_b, b)
+    if a.shape != b.shape:
+        raise ValueError(
+            f"{name_a} and {name_b} must have the same shape, got "
+            f"{tuple(a.shape)} and {tuple(b.shape)}"
+        )
+
+
+def check_same_spatial(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> None:
+    """Require equal batch size and spatial size (channels may differ)."""
+    if a.shape[0] != b.shape[0] or a.shape[2:] != b.shape[2:]:
+        raise ValueError(
+            f"{name_a} {tuple(a.shape)} and {name_b} {tuple(b.shape)} must share batch size "
+            "and height/width"
+        )
