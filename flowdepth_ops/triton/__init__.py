@@ -1,0 +1,105 @@
+"""Triton backend of flowdepth_ops (CUDA tensors; CPU tensors under ``TRITON_INTERPRET=1``).
+
+Importing this package never imports triton: the kernels and their ``torch.library.triton_op``
+registrations (namespace ``flowdepth_ops_triton``) load on the first call of an op. The public
+functions have the signatures of ``flowdepth_ops.reference`` and expect inputs the dispatcher
+has already validated (4-D, same device and dtype); non-contiguous inputs are made contiguous.
+Every backward is deterministic (gathers and per-pixel reductions, no atomics).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+import torch
+
+_import_error: str | None = None
+_imported = False
+
+
+def _triton_import_error() -> str | None:
+    """None when triton imports, else why not (cached: importing is slow)."""
+    global _import_error, _imported
+    if not _imported:
+        try:
+            importlib.import_module("triton")
+            importlib.import_module("triton.language")
+        except Exception as error:  # noqa: BLE001 - any import failure means "unavailable"
+            _import_error = f"triton is not importable ({type(error).__name__}: {error})"
+        _imported = True
+    return _import_error
+
+
+def interpreting() -> bool:
+    """True when ``TRITON_INTERPRET`` is set: kernels then run on CPU tensors (slowly)."""
+    return os.environ.get("TRITON_INTERPRET", "0").lower() not in ("", "0", "false", "off")
+
+
+def is_available() -> tuple[bool, str]:
+    """Whether the Triton backend can run here, and if not, why (for the dispatcher's message).
+
+    True needs an importable triton and either a CUDA device or ``TRITON_INTERPRET=1``.
+    """
+    if not interpreting() and not torch.cuda.is_available():
+        return False, "no CUDA device (and TRITON_INTERPRET is not set)"
+    error = _triton_import_error()
+    if error is not None:
+        return False, error
+    return True, "triton interpreter (CPU)" if interpreting() else "triton on CUDA"
+
+
+def correlation(
+    f1: torch.Tensor, f2: torch.Tensor, max_displacement: int = 4, dilation_patch: int = 1
+) -> torch.Tensor:
+    """f1, f2: (B, C, H, W) -> (B, D*D, H, W), D = 2*max_displacement + 1, divided by C."""
+    from ._correlation import correlation as impl
+
+    return impl(f1, f2, max_displacement, dilation_patch)
+
+
+def dual_head_correlation(
+    f1: torch.Tensor,
+    m1: torch.Tensor,
+    f2: torch.Tensor,
+    m2: torch.Tensor,
+    max_displacement: int = 4,
+    dilation_patch: int = 1,
+) -> torch.Tensor:
+    """f1, f2: (B, C, H, W), m1, m2: (B, K, H, W) -> (B, D*D, H, W) =
+    correlation(m1, m2) * correlation(f1, f2) (fused; K*C channels are never materialised)."""
+    from ._correlation import dual_head_correlation as impl
+
+    return impl(f1, m1, f2, m2, max_displacement, dilation_patch)
+
+
+def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zeros") -> torch.Tensor:
+    """x: (B, C, H, W), flow: (B, 2, H, W) in pixels -> (B, C, H, W), bilinear, "zeros"/"border"."""
+    from ._warp import backward_warp as impl
+
+    return impl(x, flow, padding_mode)
+
+
+def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:
+    """flow: (B, 2, H, W) -> (B, 1, H, W) of flow's dtype: 1 where the sample is inside."""
+    from ._warp import backward_warp_mask as impl
+
+    return impl(flow)
+
+
+def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """features (B, C, H, W), masks (B, K, H, W) -> (B, K*C, H, W), out[:, k*C+c] = m_k * f_c."""
+    from ._dual_head import dual_head_product as impl
+
+    return impl(features, masks)
+
+
+__all__ = [
+    "backward_warp",
+    "backward_warp_mask",
+    "correlation",
+    "dual_head_correlation",
+    "dual_head_product",
+    "interpreting",
+    "is_available",
+]

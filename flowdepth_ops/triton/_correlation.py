@@ -1,0 +1,221 @@
+"""Correlation and fused dual-head correlation as ``torch.library.triton_op``s with autograd.
+
+Ops (namespace ``flowdepth_ops_triton``):
+  correlation(f1, f2, max_displacement, dilation_patch) -> (B, D*D, H, W)
+  correlation_backward(grad, f1, f2, max_displacement, dilation_patch) -> (grad_f1, grad_f2)
+  dual_head_correlation(f1, m1, f2, m2, max_displacement, dilation_patch) -> (B, D*D, H, W)
+  dual_head_correlation_backward(grad, f1, m1, f2, m2, ...) -> (grad_f1, grad_m1, grad_f2, grad_m2)
+Both backwards are gathers: every output element is written by exactly one program, so they
+are deterministic.
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+from torch.library import triton_op
+
+from ._correlation_kernels import correlation_backward_kernel, correlation_forward_kernel
+from ._runtime import accumulator_dtype, launch, next_power_of_2
+
+
+def _forward(
+    f1: torch.Tensor,
+    f2: torch.Tensor,
+    m1: torch.Tensor | None,
+    m2: torch.Tensor | None,
+    max_displacement: int,
+    dilation_patch: int,
+    store_factors: bool = False,
+):
+    """Launch the forward kernel; returns ``out`` or, with store_factors, ``(corr_f, corr_m)``."""
+    f1, f2 = f1.contiguous(), f2.contiguous()
+    batch, channels, height, width = f1.shape
+    size = 2 * max_displacement + 1
+    dual = m1 is not None
+    if dual:
+        m1, m2 = m1.contiguous(), m2.contiguous()
+        heads = m1.shape[1]
+    else:
+        m1, m2, heads = f1, f2, 1
+    out = f1.new_empty(batch, size * size, height, width)
+    factor_f = torch.empty_like(out) if store_factors else out
+    factor_m = torch.empty_like(out) if store_factors else out
+    if out.numel() == 0:
+        return (factor_f, factor_m) if store_factors else out
+    if channels == 0 or (dual and heads == 0):
+        # An empty channel sum is 0 (the reference divides by max(C, 1)).
+        out.zero_()
+        return (out, out.clone()) if store_factors else out
+
+    def grid(meta):
+        return (triton.cdiv(width, meta["BLOCK_W"]), height * size, batch)
+
+    launch(
+        correlation_forward_kernel,
+        grid,
+        f1,
+        f2,
+        m1,
+        m2,
+        out,
+        factor_f,
+        factor_m,
+        channels,
+        heads,
+        height,
+        width,
+        1.0 / channels,
+        1.0 / heads,
+        MAX_DISP=max_displacement,
+        DILATION=dilation_patch,
+        DUAL=dual,
+        STORE_FACTORS=store_factors,
+        ACC=accumulator_dtype(f1.dtype),
+        BLOCK_J=next_power_of_2(size),
+    )
+    return (factor_f, factor_m) if store_factors else out
+
+
+def _gather_backward(
+    grad: torch.Tensor,
+    scale: torch.Tensor | None,
+    other: torch.Tensor,
+    max_displacement: int,
+    dilation_patch: int,
+    for_second: bool,
+) -> torch.Tensor:
+    """Gradient of f1 (``other`` = f2) or, with for_second, of f2 (``other`` = f1)."""
+    batch, channels, height, width = other.shape
+    grad_in = torch.empty_like(other)
+    if grad_in.numel() == 0:
+        return grad_in
+
+    def grid(meta):
+        return (
+            triton.cdiv(width, meta["BLOCK_W"]),
+            height * triton.cdiv(channels, meta["BLOCK_C"]),
+            batch,
+        )
+
+    launch(
+        correlation_backward_kernel,
+        grid,
+        grad,
+        grad if scale is None else scale,
+        other,
+        grad_in,
+        channels,
+        height,
+        width,
+        1.0 / channels,
+        MAX_DISP=max_displacement,
+        DILATION=dilation_patch,
+        FOR_SECOND=for_second,
+        HAS_SCALE=scale is not None,
+        ACC=accumulator_dtype(other.dtype),
+    )
+    return grad_in
+
+
+@triton_op("flowdepth_ops_triton::correlation", mutates_args=())
+def correlation_op(
+    f1: torch.Tensor, f2: torch.Tensor, max_displacement: int, dilation_patch: int
+) -> torch.Tensor:
+    return _forward(f1, f2, None, None, max_displacement, dilation_patch)
+
+
+@triton_op("flowdepth_ops_triton::correlation_backward", mutates_args=())
+def correlation_backward_op(
+    grad: torch.Tensor,
+    f1: torch.Tensor,
+    f2: torch.Tensor,
+    max_displacement: int,
+    dilation_patch: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    grad, f1, f2 = grad.contiguous(), f1.contiguous(), f2.contiguous()
+    grad_f1 = _gather_backward(grad, None, f2, max_displacement, dilation_patch, for_second=False)
+    grad_f2 = _gather_backward(grad, None, f1, max_displacement, dilation_patch, for_second=True)
+    return grad_f1, grad_f2
+
+
+@triton_op("flowdepth_ops_triton::dual_head_correlation", mutates_args=())
+def dual_head_correlation_op(
+    f1: torch.Tensor,
+    m1: torch.Tensor,
+    f2: torch.Tensor,
+    m2: torch.Tensor,
+    max_displacement: int,
+    dilation_patch: int,
+) -> torch.Tensor:
+    return _forward(f1, f2, m1, m2, max_displacement, dilation_patch)
+
+
+@triton_op("flowdepth_ops_triton::dual_head_correlation_backward", mutates_args=())
+def dual_head_correlation_backward_op(
+    grad: torch.Tensor,
+    f1: torch.Tensor,
+    m1: torch.Tensor,
+    f2: torch.Tensor,
+    m2: torch.Tensor,
+    max_displacement: int,
+    dilation_patch: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """out = corr(m1, m2) * corr(f1, f2), so each pair's gradient is a plain correlation
+    backward with grad scaled by the other factor (recomputed here, not saved)."""
+    grad = grad.contiguous()
+    f1, m1, f2, m2 = (t.contiguous() for t in (f1, m1, f2, m2))
+    corr_f, corr_m = _forward(f1, f2, m1, m2, max_displacement, dilation_patch, store_factors=True)
+    args = (max_displacement, dilation_patch)
+    grad_f1 = _gather_backward(grad, corr_m, f2, *args, for_second=False)
+    grad_f2 = _gather_backward(grad, corr_m, f1, *args, for_second=True)
+    grad_m1 = _gather_backward(grad, corr_f, m2, *args, for_second=False)
+    grad_m2 = _gather_backward(grad, corr_f, m1, *args, for_second=True)
+    return grad_f1, grad_m1, grad_f2, grad_m2
+
+
+def _setup_correlation(ctx, inputs, output):
+    f1, f2, max_displacement, dilation_patch = inputs
+    ctx.save_for_backward(f1, f2)
+    ctx.args = (max_displacement, dilation_patch)
+
+
+def _correlation_grad(ctx, grad):
+    f1, f2 = ctx.saved_tensors
+    grad_f1, grad_f2 = correlation_backward_op(grad, f1, f2, *ctx.args)
+    return grad_f1, grad_f2, None, None
+
+
+def _setup_dual(ctx, inputs, output):
+    f1, m1, f2, m2, max_displacement, dilation_patch = inputs
+    ctx.save_for_backward(f1, m1, f2, m2)
+    ctx.args = (max_displacement, dilation_patch)
+
+
+def _dual_grad(ctx, grad):
+    grads = dual_head_correlation_backward_op(grad, *ctx.saved_tensors, *ctx.args)
+    return (*grads, None, None)
+
+
+correlation_op.register_autograd(_correlation_grad, setup_context=_setup_correlation)
+dual_head_correlation_op.register_autograd(_dual_grad, setup_context=_setup_dual)
+
+
+def correlation(
+    f1: torch.Tensor, f2: torch.Tensor, max_displacement: int = 4, dilation_patch: int = 1
+) -> torch.Tensor:
+    """Triton cost volume; contract and shapes as ``flowdepth_ops.reference.correlation``."""
+    return correlation_op(f1, f2, int(max_displacement), int(dilation_patch))
+
+
+def dual_head_correlation(
+    f1: torch.Tensor,
+    m1: torch.Tensor,
+    f2: torch.Tensor,
+    m2: torch.Tensor,
+    max_displacement: int = 4,
+    dilation_patch: int = 1,
+) -> torch.Tensor:
+    """Fused ``correlation(dual_head_product(f1, m1), dual_head_product(f2, m2))`` computed as
+    ``correlation(m1, m2) * correlation(f1, f2)``; f: (B, C, H, W), m: (B, K, H, W)."""
+    return dual_head_correlation_op(f1, m1, f2, m2, int(max_displacement), int(dilation_patch))

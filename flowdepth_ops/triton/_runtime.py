@@ -1,0 +1,52 @@
+"""Launch helpers shared by the Triton kernels: interpreter detection, dtypes, block sizes.
+
+Imported only by the kernel modules, i.e. only after triton imported successfully.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import triton
+import triton.language as tl
+from torch._subclasses.fake_tensor import is_fake
+from torch.library import wrap_triton
+
+
+def interpreting() -> bool:
+    """True when ``TRITON_INTERPRET`` asks triton to run kernels in its CPU interpreter."""
+    return os.environ.get("TRITON_INTERPRET", "0").lower() not in ("", "0", "false", "off")
+
+
+def accumulator_dtype(dtype: torch.dtype) -> tl.dtype:
+    """float32 accumulation for float32/float16/bfloat16, float64 for float64 inputs."""
+    return tl.float64 if dtype == torch.float64 else tl.float32
+
+
+def launch(kernel, grid, *args, **meta) -> None:
+    """Launch ``kernel`` through ``wrap_triton`` so ``torch.compile`` / make_fx can trace it.
+
+    In interpreter mode ``wrap_triton`` hands back the raw interpreted function, which would
+    dereference a FakeTensor's storage; there (and only there) a launch on fake tensors is a
+    no-op, which is exactly what the fake kernel needs: outputs are allocated, not filled.
+    """
+    if interpreting() and any(isinstance(a, torch.Tensor) and is_fake(a) for a in args):
+        return
+    wrap_triton(kernel)[grid](*args, **meta)
+
+
+def autotune_configs(gpu_configs: list[dict], interpreter_config: dict) -> list[triton.Config]:
+    """The configs a kernel is autotuned over: a short GPU list, or one config in the interpreter
+    (every extra config would be run and timed there, at seconds per launch)."""
+    chosen = [interpreter_config] if interpreting() else gpu_configs
+    configs = []
+    for entry in chosen:
+        entry = dict(entry)
+        num_warps = entry.pop("num_warps", 4)
+        configs.append(triton.Config(entry, num_warps=num_warps))
+    return configs
+
+
+def next_power_of_2(n: int) -> int:
+    return triton.next_power_of_2(max(int(n), 1))
