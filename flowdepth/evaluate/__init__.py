@@ -1,0 +1,30 @@
+"""Evaluation: Eigen-protocol depth metrics, KITTI-devkit flow metrics, speed, result tables."""
+
+from .depth_metrics import (
+    DEPTH_METRIC_NAMES,
+    DepthEvalResult,
+    compute_depth_errors,
+    eigen_mask,
+    evaluate_depth,
+    garg_crop_bounds,
+)
+from .flow_metrics import FlowMetrics, interpolate_background, resize_flow
+from .report import TABLE_KEYS, format_table, write_csv, write_json
+from .speed import measure_fps
+
+__all__ = [
+    "DEPTH_METRIC_NAMES",
+    "TABLE_KEYS",
+    "DepthEvalResult",
+    "FlowMetrics",
+    "compute_depth_errors",
+    "eigen_mask",
+    "evaluate_depth",
+    "format_table",
+    "garg_crop_bounds",
+    "interpolate_background",
+    "measure_fps",
+    "resize_flow",
+    "write_csv",
+    "write_json",
+]
