@@ -1,0 +1,359 @@
+"""Training configuration: typed dataclasses, loaded from JSON (or YAML) plus CLI overrides.
+
+One dataclass per concern (data, losses, stages, optimiser), gathered in :class:`TrainConfig`.
+Defaults follow the paper (Sec. III-E): stage 1 ``depth`` 20 epochs at 1e-4, stage 2 ``flow``
+20 epochs at 1e-4, stage 3 ``f2d`` 5 epochs at 1e-5, Adam. Image size and batch size default
+to values that run on a 2-core CPU; the paper used 1024x320.
+
+Overrides are ``dotted.key=value`` strings; the value is parsed as JSON when it is valid JSON
+(``1``, ``1e-4``, ``null``, ``[1, 2]``, ``true``) and taken as a plain string otherwise
+(``variant=VI``). List items are addressed by index: ``stages.0.max_steps=2``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+STAGE_NAMES = ("depth", "flow", "f2d")
+VARIANTS = ("I", "II", "III", "IV", "V", "VI")
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is invalid; the message names the key."""
+
+
+@dataclass
+class DataConfig:
+    """Where the frames come from and at which size the network sees them.
+
+    ``root`` is a KITTI-raw tree (monodepth2 layout) with ``splits/<split>/train_files.txt``.
+    When ``generate_if_missing`` is set and the split file does not exist, the synthetic
+    default dataset is rendered into ``root``'s parent first (``<parent>/raw`` is its KITTI-raw
+    tree), so a plain ``flowdepth train`` works without a download.
+    """
+
+    root: str = "data/synthetic/raw"
+    split: str = "eigen_zhou"
+    train_file: str = "train_files.txt"
+    height: int = 128
+    width: int = 416
+    frame_offsets: tuple[int, ...] = (0, -1, 1)
+    augment: bool = True
+    num_workers: int = 0
+    generate_if_missing: bool = True
+
+
+@dataclass
+class LossConfig:
+    """Weights of the loss terms (DESIGN.md section 4).
+
+    ``flow_supervision``: ``"unsupervised"`` (photometric + occlusion + smoothness, the
+    default), ``"supervised"`` (multi-scale EPE; the batches must carry ``flow_gt``) or
+    ``"auto"`` (supervised whenever a batch carries ``flow_gt``). ``flow_smoothness`` is
+    the unsupervised loss's ``smooth_weight`` (ARFlow's KITTI value, 50); ``flow_census``
+    swaps SSIM + L1 for the census distance in the flow photometric term.
+    """
+
+    depth_weight: float = 1.0
+    flow_weight: float = 1.0
+    depth_smoothness: float = 1e-3
+    automask: bool = True
+    flow_smoothness: float = 50.0
+    flow_census: bool = False
+    flow_supervision: str = "unsupervised"
+
+
+@dataclass
+class StageConfig:
+    """One training stage: which parts train (``name``), for how long, at which rate.
+
+    ``name``: ``"depth"`` (encoder + depth decoder + pose), ``"flow"`` (+ flow decoder, D2F,
+    dual-head masks; EMA teacher updates) or ``"f2d"`` (+ F2D). The stage ends after
+    ``epochs`` epochs or ``max_steps`` optimiser steps, whichever comes first.
+    """
+
+    name: str
+    epochs: int
+    lr: float
+    max_steps: int | None = None
+
+
+def paper_stages() -> list[StageConfig]:
+    """The paper's schedule: 20 / 20 / 5 epochs at 1e-4 / 1e-4 / 1e-5."""
+    return [
+        StageConfig("depth", epochs=20, lr=1e-4),
+        StageConfig("flow", epochs=20, lr=1e-4),
+        StageConfig("f2d", epochs=5, lr=1e-5),
+    ]
+
+
+@dataclass
+class OptimizerConfig:
+    """Adam hyper-parameters shared by every stage (the learning rate is per stage)."""
+
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 0.0
+    grad_clip_norm: float | None = None
+
+
+@dataclass
+class TrainConfig:
+    """Everything one training run needs; saved as ``config.json`` beside every run.
+
+    ``output_dir`` is the run folder (config, ``metrics.jsonl``, ``checkpoints/``).
+    ``resume`` is a checkpoint file or a run folder (then its ``checkpoints/last.pt``).
+    ``checkpoint_every``: steps between periodic checkpoints (0: only at the end of each
+    stage). ``threads``: ``torch.set_num_threads`` per process (None: leave as is).
+    ``device``: ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
+    ``ema_decay``: the cap of the teacher decay ``min(1 - 1/(n+1), ema_decay)``.
+    """
+
+    variant: str = "VI"
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    stages: list[StageConfig] = field(default_factory=paper_stages)
+    batch_size: int = 4
+    ema_decay: float = 0.999
+    seed: int = 0
+    threads: int | None = None
+    device: str = "auto"
+    output_dir: str = "runs/train"
+    log_every: int = 10
+    checkpoint_every: int = 0
+    resume: str | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (tuples become lists) that :func:`from_dict` reads back."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def save(self, path: str | Path) -> None:
+        """Write the config as indented JSON."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+def validate(config: TrainConfig) -> None:
+    """Raise :class:`ConfigError` naming the first inconsistent value."""
+    if config.variant not in VARIANTS:
+        raise ConfigError(f"variant must be one of {', '.join(VARIANTS)}, got {config.variant!r}")
+    if config.data.height % 32 or config.data.width % 32 or config.data.height <= 0:
+        raise ConfigError(
+            f"data.height and data.width must be positive multiples of 32, got "
+            f"{config.data.height}x{config.data.width}"
+        )
+    if 0 not in config.data.frame_offsets or 1 not in config.data.frame_offsets:
+        raise ConfigError(
+            f"data.frame_offsets must contain 0 and 1 (frames t and t+1), got {config.data.frame_offsets}"
+        )
+    if config.batch_size < 1:
+        raise ConfigError(f"batch_size must be >= 1, got {config.batch_size}")
+    if not config.stages:
+        raise ConfigError("stages must list at least one stage")
+    for i, stage in enumerate(config.stages):
+        if stage.name not in STAGE_NAMES:
+            raise ConfigError(
+                f"stages.{i}.name must be one of {', '.join(STAGE_NAMES)}, got {stage.name!r}"
+            )
+        if stage.epochs < 0 or (stage.max_steps is not None and stage.max_steps < 0):
+            raise ConfigError(f"stages.{i}: epochs and max_steps must be >= 0")
+        if stage.lr <= 0:
+            raise ConfigError(f"stages.{i}.lr must be > 0, got {stage.lr}")
+    if config.loss.flow_supervision not in ("unsupervised", "supervised", "auto"):
+        raise ConfigError(
+            "loss.flow_supervision must be 'unsupervised', 'supervised' or 'auto', got "
+            f"{config.loss.flow_supervision!r}"
+        )
+    if not 0.0 <= config.ema_decay < 1.0:
+        raise ConfigError(f"ema_decay must be in [0, 1), got {config.ema_decay}")
+    if config.log_every < 1 or config.checkpoint_every < 0:
+        raise ConfigError("log_every must be >= 1 and checkpoint_every >= 0")
+    if config.device not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"device must be 'auto', 'cpu' or 'cuda', got {config.device!r}")
+
+
+# --- dict <-> dataclass ----------------------------------------------------------------------
+
+
+def _convert(value: Any, hint: Any, key: str) -> Any:
+    """Coerce a JSON value to the annotated type ``hint``; ``key`` names it in errors."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(hint)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in options:
+            if option is type(None):
+                continue
+            try:
+                return _convert(value, option, key)
+            except ConfigError as error:
+                errors.append(str(error))
+        raise ConfigError(errors[0] if errors else f"{key}: cannot be {value!r}")
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key} must be a mapping, got {value!r}")
+        return _from_mapping(hint, value, key)
+    if origin in (list, tuple):
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key} must be a list, got {value!r}")
+        args = typing.get_args(hint)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{key} must have {len(args)} items, got {len(value)}")
+            return tuple(
+                _convert(v, a, f"{key}.{i}")
+                for i, (v, a) in enumerate(zip(value, args, strict=True))
+            )
+        item = args[0] if args else Any
+        items = [_convert(v, item, f"{key}.{i}") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if hint is Any:
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {hint}")
+
+
+def _from_mapping(cls: type, mapping: dict[str, Any], prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(mapping) - set(names))
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(
+            f"unknown config key {where}{unknown[0]!s}; valid keys here: {', '.join(names)}"
+        )
+    kwargs = {
+        name: _convert(value, hints[name], f"{prefix}.{name}" if prefix else name)
+        for name, value in mapping.items()
+    }
+    try:
+        return cls(**kwargs)
+    except TypeError as error:  # a required field (e.g. a stage's name) is missing
+        raise ConfigError(f"{prefix or cls.__name__}: {error}") from None
+
+
+def from_dict(mapping: dict[str, Any]) -> TrainConfig:
+    """Build a validated :class:`TrainConfig`; missing keys keep their defaults."""
+    return _from_mapping(TrainConfig, mapping)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_overrides(mapping: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Set ``dotted.key=value`` overrides on a (nested) config dict; returns a new dict."""
+    result = json.loads(json.dumps(mapping))
+    for override in overrides:
+        key, sep, text = override.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"override {override!r} is not of the form key=value")
+        parts = key.split(".")
+        node: Any = result
+        for depth, part in enumerate(parts[:-1]):
+            node = _child(node, part, ".".join(parts[: depth + 1]))
+        _set_child(node, parts[-1], _parse_value(text), key)
+    return result
+
+
+def _child(node: Any, part: str, key: str) -> Any:
+    if isinstance(node, list):
+        index = _index(node, part, key)
+        return node[index]
+    if isinstance(node, dict):
+        if part not in node:
+            raise ConfigError(f"unknown config key {key}")
+        if node[part] is None:
+            node[part] = {}
+        return node[part]
+    raise ConfigError(f"config key {key} is not a mapping or list")
+
+
+def _set_child(node: Any, part: str, value: Any, key: str) -> None:
+    if isinstance(node, list):
+        node[_index(node, part, key)] = value
+    elif isinstance(node, dict):
+        node[part] = value  # unknown keys are reported by from_dict with the valid ones
+    else:
+        raise ConfigError(f"config key {key} is not a mapping or list")
+
+
+def _index(node: list, part: str, key: str) -> int:
+    if not part.isdigit() or int(part) >= len(node):
+        raise ConfigError(f"config key {key}: index must be 0..{len(node) - 1}, got {part!r}")
+    return int(part)
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a JSON file (or YAML when PyYAML is installed and the suffix is .yaml/.yml)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    text = path.read_text()
+    if path.suffix in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:
+            raise ConfigError(
+                f"{path}: reading YAML needs PyYAML (pip install pyyaml); or use a .json config"
+            ) from None
+        data = yaml.safe_load(text)
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ConfigError(f"{path}: not valid JSON ({error})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """Defaults, then the file at ``path`` (if given), then ``overrides`` (``key=value``)."""
+    mapping = TrainConfig().to_dict()
+    if path is not None:
+        mapping = _merge(mapping, read_config_file(path))
+    return from_dict(apply_overrides(mapping, list(overrides or [])))
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    """Recursive dict update: nested mappings merge, everything else (lists too) replaces."""
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
