@@ -1,0 +1,159 @@
+"""Exchange blocks between the depth and flow branches (paper Sec. III-A, III-C).
+
+- :class:`D2FFusion`: ``Φ = conv1x1(Φ_en ⊕ Φ_depth)``.
+- :class:`DualHeadMaskNet`: paper Eq. 2, K masks per frame and level.
+- :func:`warp_to_first`: frame-t+1 features/masks warped into frame t by the coarser flow.
+- :func:`cost_volume`: ``LeakyReLU_0.1(correlation(Ψ_t, Ψ̄_t, d))`` with Ψ = M ⊗ Φ when masks
+  are given (fused ``dual_head_correlation``, never materialising the K*C channels).
+- :class:`F2DBlock`: ``Φ̃_depth = conv3x3(Φ_depth ⊕ C_0)`` with ``C_0`` the zero-displacement
+  correlation of min-max normalised ``Φ_t`` and ``warp(Φ_t+1, F)``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from flowdepth_ops import (
+    backward_warp,
+    backward_warp_mask,
+    correlation,
+    dual_head_correlation,
+    dual_head_product,
+)
+
+from .layers import LEAKY_SLOPE, kaiming_init
+
+NORMALISE_EPS = 1e-6
+
+
+class D2FFusion(nn.Module):
+    """1x1 fusion of encoder and depth features (D2F); without depth it is a 1x1 projection.
+
+    Forward:
+        encoder_feature: (N, C_en, h, w); depth_feature: (N, C_depth, h, w) or ``None``
+        when built with ``depth_channels=0``.
+
+    Returns:
+        Φ: (N, out_channels, h, w).
+    """
+
+    def __init__(self, encoder_channels: int, depth_channels: int, out_channels: int):
+        super().__init__()
+        self.uses_depth = depth_channels > 0
+        self.conv = nn.Conv2d(encoder_channels + depth_channels, out_channels, 1)
+        kaiming_init(self, "linear")
+
+    def forward(
+        self, encoder_feature: torch.Tensor, depth_feature: torch.Tensor | None
+    ) -> torch.Tensor:
+        if self.uses_depth:
+            if depth_feature is None:
+                raise ValueError("D2FFusion built with depth channels needs depth_feature")
+            encoder_feature = torch.cat([encoder_feature, depth_feature], dim=1)
+        return self.conv(encoder_feature)
+
+
+class DualHeadMaskNet(nn.Module):
+    """One level of paper Eq. 2: ``M = σ(C3(ReLU(C3(Φ_en)) ⊕ up(M_prev)))`` (no ``up`` at level 1).
+
+    Forward:
+        encoder_feature: (N, C_en, h, w); previous: (N, K, h/2, w/2) masks of the coarser level
+        or ``None`` at the coarsest level.
+
+    Returns:
+        (N, K, h, w) masks in (0, 1).
+    """
+
+    def __init__(self, encoder_channels: int, hidden_channels: int, heads: int, first: bool):
+        super().__init__()
+        self.first = first
+        self.embed = nn.Conv2d(encoder_channels, hidden_channels, 3, 1, 1)
+        self.head = nn.Conv2d(hidden_channels + (0 if first else heads), heads, 3, 1, 1)
+        kaiming_init(self, "relu")
+
+    def forward(self, encoder_feature: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
+        x = F.relu(self.embed(encoder_feature))
+        if not self.first:
+            if previous is None:
+                raise ValueError("masks of the coarser level are required below level 1")
+            up = F.interpolate(previous, size=x.shape[-2:], mode="bilinear", align_corners=False)
+            x = torch.cat([x, up], dim=1)
+        return torch.sigmoid(self.head(x))
+
+
+def warp_to_first(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """Backward-warp second-frame ``x (N, C, h, w)`` by ``flow (N, 2, h, w)``; samples outside
+    the image are zeroed (PWC-Net's warp mask)."""
+    return backward_warp(x, flow) * backward_warp_mask(flow)
+
+
+def cost_volume(
+    first: torch.Tensor,
+    second: torch.Tensor,
+    first_masks: torch.Tensor | None,
+    second_masks: torch.Tensor | None,
+    max_displacement: int,
+) -> torch.Tensor:
+    """``LeakyReLU_0.1`` of the correlation of Ψ_t and Ψ̄_t (paper Eq. 1).
+
+    Args:
+        first, second: (N, C, h, w) Φ_t and the (already warped) Φ̄_t.
+        first_masks, second_masks: (N, K, h, w) dual-head masks, or both ``None``.
+
+    Returns:
+        (N, (2d+1)^2, h, w).
+    """
+    if first_masks is None:
+        cost = correlation(first, second, max_displacement)
+    else:
+        cost = dual_head_correlation(first, first_masks, second, second_masks, max_displacement)
+    return F.leaky_relu(cost, LEAKY_SLOPE)
+
+
+def first_frame_features(features: torch.Tensor, masks: torch.Tensor | None) -> torch.Tensor:
+    """Ψ_t = M ⊗ Φ (``(N, K*C, h, w)``) with masks, else Φ itself: what the estimator reads."""
+    return features if masks is None else dual_head_product(features, masks)
+
+
+def min_max_normalise(x: torch.Tensor) -> torch.Tensor:
+    """Scale each sample of ``x (N, C, h, w)`` to [0, 1] over all of (C, h, w)."""
+    low = x.amin(dim=(1, 2, 3), keepdim=True)
+    high = x.amax(dim=(1, 2, 3), keepdim=True)
+    return (x - low) / (high - low + NORMALISE_EPS)
+
+
+class F2DBlock(nn.Module):
+    """Flow-to-depth refinement of one level.
+
+    The 3x3 conv starts as the identity on the depth channels (``dirac``) plus a
+    Kaiming-initialised column for ``C_0``: adding F2D in training stage 3 then starts from
+    the depth decoder that stages 1-2 trained instead of scrambling its features.
+
+    Forward:
+        depth_feature: (N, C_d, h, w) Φ_depth of the first frames.
+        first, second: (N, C, h, w) fused features Φ_t, Φ_t+1 of the flow branch that feeds F2D.
+        flow: (N, 2, h, w) that branch's flow of this level, first -> second, in pixels.
+
+    Returns:
+        Φ̃_depth: (N, C_d, h, w).
+    """
+
+    def __init__(self, depth_channels: int):
+        super().__init__()
+        self.conv = nn.Conv2d(depth_channels + 1, depth_channels, 3, 1, 1)
+        kaiming_init(self, "linear")
+        with torch.no_grad():
+            nn.init.dirac_(self.conv.weight[:, :depth_channels])
+
+    def forward(
+        self,
+        depth_feature: torch.Tensor,
+        first: torch.Tensor,
+        second: torch.Tensor,
+        flow: torch.Tensor,
+    ) -> torch.Tensor:
+        warped = warp_to_first(second, flow)
+        similarity = correlation(min_max_normalise(first), min_max_normalise(warped), 0)
+        return self.conv(torch.cat([depth_feature, similarity], dim=1))

@@ -1,0 +1,290 @@
+"""``FlowDepthNet``: the paper's network (Fig. 2) with every ablation variant I-VI.
+
+Data flow of one call, top-down (shared-encoder variants II-VI):
+
+1. The shared ResNet-18 encodes frame t and frame t+1 (one batch of 2B frames).
+2. For each level (1/32, 1/16, 1/8, 1/4):
+   a. depth decoder ``upconv(i, 0)`` gives Φ_depth for both frames;
+   b. each running flow branch (student, and in training the EMA teacher) fuses
+      Φ_en ⊕ Φ_depth (D2F), builds dual-head masks, warps frame t+1 by the coarser flow,
+      correlates and estimates this level's flow;
+   c. F2D refines Φ_depth of every first frame with the flow of the branch that feeds it
+      (the teacher with EMA, else the student);
+   d. the depth decoder upsamples, adds the skip and predicts the disparity.
+3. The last depth level (1/2 -> 1/1) and the x4 flow upsampling finish the outputs.
+
+Why both flow directions run whenever F2D is on: the depth features of frame t+1 that D2F
+reads are themselves F2D-refined by the flow t+1 -> t, so frame t+1 is the "first frame" of
+the reversed pair in the same batched pass. Without F2D only t -> t+1 runs unless
+``backward=True``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .baseline import MonodepthPWCBaseline
+from .depth_decoder import DepthDecoder
+from .ema import EMATeacher
+from .encoder import ResnetEncoder, load_torchvision_resnet18
+from .exchange import F2DBlock
+from .flow_branch import DEPTH_CHANNELS, BranchState, FlowBranch
+from .layers import FramePairing, check_image_pair, upsample_flow
+from .outputs import FlowDepthOutput
+
+VARIANT_FLAGS = {
+    #       shared, d2f,   f2d,   ema,   dual_head
+    "I": (False, False, False, False, False),
+    "II": (True, True, False, False, False),
+    "III": (True, True, True, False, False),
+    "IV": (True, True, True, True, False),
+    "V": (True, True, False, False, True),
+    "VI": (True, True, True, True, True),
+}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture switches (paper Table I) and the sizes the paper leaves open.
+
+    Attributes:
+        shared_encoder: one ResNet-18 for depth and flow; ``False`` is the separate
+            monodepth2 + PWC-Net baseline (variant I), which takes no other flag.
+        d2f: the flow branch's 1x1 fusion also reads depth-decoder features.
+        f2d: flow-to-depth refinement of the depth features at the 4 flow levels.
+        ema: mean-teacher copy of the flow branch; it feeds F2D and runs at inference.
+        dual_head: K-head masks and Ψ = M ⊗ Φ in the cost volume.
+        ema_decay: upper bound of the EMA coefficient.
+        pretrained_encoder_path: local torchvision ResNet-18 state dict, or ``None`` (random).
+        fused_channels: D2F output channels at 1/32, 1/16, 1/8, 1/4 (open in the paper;
+            chosen to bring the parameter counts close to Table I).
+        mask_hidden_channels: first conv width of each mask net (open in the paper).
+        heads: K of the dual-head mechanism.
+        max_displacement: cost-volume range.
+    """
+
+    shared_encoder: bool = True
+    d2f: bool = True
+    f2d: bool = True
+    ema: bool = True
+    dual_head: bool = True
+    ema_decay: float = 0.999
+    pretrained_encoder_path: str | None = None
+    fused_channels: tuple[int, ...] = (32, 24, 16, 16)
+    mask_hidden_channels: int = 16
+    heads: int = 2
+    max_displacement: int = 4
+
+    @classmethod
+    def variant(cls, name: str, **overrides) -> ModelConfig:
+        """The configuration of ablation variant ``name`` ("I" .. "VI"), with field overrides."""
+        key = name.strip().upper()
+        if key not in VARIANT_FLAGS:
+            raise ValueError(f"unknown variant {name!r}; expected one of {list(VARIANT_FLAGS)}")
+        shared, d2f, f2d, ema, dual_head = VARIANT_FLAGS[key]
+        return cls(
+            shared_encoder=shared, d2f=d2f, f2d=f2d, ema=ema, dual_head=dual_head, **overrides
+        )
+
+    def __post_init__(self):
+        if not self.shared_encoder and (self.d2f or self.f2d or self.ema or self.dual_head):
+            raise ValueError(
+                "shared_encoder=False is the separate baseline (variant I); it has no "
+                "d2f/f2d/ema/dual_head"
+            )
+        if len(self.fused_channels) != 4 or min(self.fused_channels) < 1:
+            raise ValueError(f"fused_channels needs 4 positive values, got {self.fused_channels}")
+        if self.heads < 1 or self.mask_hidden_channels < 1 or self.max_displacement < 0:
+            raise ValueError("heads, mask_hidden_channels must be >= 1, max_displacement >= 0")
+
+    @property
+    def name(self) -> str | None:
+        """The Table I variant these flags match (sizes aside), or ``None``."""
+        flags = (self.shared_encoder, self.d2f, self.f2d, self.ema, self.dual_head)
+        return next((k for k, v in VARIANT_FLAGS.items() if v == flags), None)
+
+
+class FlowDepthNet(nn.Module):
+    """Joint monocular depth and optical flow network, variants I-VI.
+
+    Forward:
+        image_t, image_t1: (B, 3, H, W) float in [0, 1], H and W multiples of 32.
+        backward: also return the flow t+1 -> t (for the occlusion check).
+
+    Returns:
+        :class:`FlowDepthOutput` (pyramids finest first; see its docstring for the layout).
+
+    In ``train()`` mode the student flow is returned (it is what the loss trains); with EMA
+    the teacher runs alongside, without gradients, and feeds F2D. In ``eval()`` mode the
+    teacher alone runs (the student is dropped, as in the paper).
+    """
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = config if config is not None else ModelConfig.variant("VI")
+        cfg = self.config
+        self.f2d: nn.ModuleList | None = None
+        self.teacher: EMATeacher | None = None
+        if not cfg.shared_encoder:
+            self.baseline = MonodepthPWCBaseline(cfg.max_displacement)
+            if cfg.pretrained_encoder_path is not None:
+                load_torchvision_resnet18(self.baseline.depth_encoder, cfg.pretrained_encoder_path)
+            return
+        self.encoder = ResnetEncoder()
+        if cfg.pretrained_encoder_path is not None:
+            load_torchvision_resnet18(self.encoder, cfg.pretrained_encoder_path)
+        self.depth_decoder = DepthDecoder(self.encoder.num_ch_enc)
+        self.flow_branch = FlowBranch(
+            cfg.fused_channels,
+            use_depth=cfg.d2f,
+            dual_head=cfg.dual_head,
+            heads=cfg.heads,
+            mask_hidden_channels=cfg.mask_hidden_channels,
+            max_displacement=cfg.max_displacement,
+        )
+        self.f2d = nn.ModuleList(F2DBlock(c) for c in DEPTH_CHANNELS) if cfg.f2d else None
+        self.teacher = EMATeacher(self.flow_branch, cfg.ema_decay) if cfg.ema else None
+
+    # ----------------------------------------------------------------- public API
+    def forward(
+        self, image_t: torch.Tensor, image_t1: torch.Tensor, backward: bool = False
+    ) -> FlowDepthOutput:
+        check_image_pair(image_t, image_t1)
+        if not self.config.shared_encoder:
+            return self.baseline(image_t, image_t1, backward=backward)
+        return self._run(image_t, image_t1, backward=backward, with_disp_t1=True)
+
+    def predict(self, image_t: torch.Tensor, image_t1: torch.Tensor) -> FlowDepthOutput:
+        """Inference outputs only: ``disp_t`` and ``flow`` (``disp_t1`` empty, no masks).
+
+        Call in ``eval()`` mode (ideally under ``torch.inference_mode()``) so the EMA teacher
+        runs. The frame-t+1 depth decoder still runs to 1/4 because D2F reads its features.
+        """
+        check_image_pair(image_t, image_t1)
+        if not self.config.shared_encoder:
+            out = self.baseline(image_t, image_t1, backward=False, with_disp_t1=False)
+        else:
+            out = self._run(image_t, image_t1, backward=False, with_disp_t1=False)
+        return FlowDepthOutput(disp_t=out.disp_t, disp_t1=[], flow=out.flow)
+
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Trainable parameters by training stage; the EMA teacher never appears.
+
+        Keys: ``"encoder"``, ``"depth"`` (depth decoder), ``"flow"`` (the student flow
+        branch: D2F fusion, mask nets, estimators, context; for variant I the whole
+        PWC-Net), ``"f2d"`` (empty without F2D).
+        """
+        if not self.config.shared_encoder:
+            base = self.baseline
+            return {
+                "encoder": list(base.depth_encoder.parameters()),
+                "depth": list(base.depth_decoder.parameters()),
+                "flow": list(base.pwc.parameters()),
+                "f2d": [],
+            }
+        return {
+            "encoder": list(self.encoder.parameters()),
+            "depth": list(self.depth_decoder.parameters()),
+            "flow": list(self.flow_branch.parameters()),
+            "f2d": [] if self.f2d is None else list(self.f2d.parameters()),
+        }
+
+    def update_teacher(self, step: int) -> None:
+        """EMA step of the teacher after optimiser step ``step`` (from 0); no-op without EMA."""
+        if self.teacher is not None:
+            self.teacher.update(self.flow_branch, step)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """``nn.Module.load_state_dict`` that names this variant when keys do not match."""
+        if strict:
+            own = set(self.state_dict().keys())
+            given = set(state_dict.keys())
+            missing, unexpected = sorted(own - given), sorted(given - own)
+            if missing or unexpected:
+                raise RuntimeError(
+                    f"checkpoint does not fit FlowDepthNet variant {self.config.name or self.config}: "
+                    f"missing keys ({len(missing)}): {missing[:20]}"
+                    f"{' ...' if len(missing) > 20 else ''}; "
+                    f"unexpected keys ({len(unexpected)}): {unexpected[:20]}"
+                    f"{' ...' if len(unexpected) > 20 else ''}"
+                )
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+    # ----------------------------------------------------------------- internals
+    def _branches(self) -> tuple[FlowBranch, FlowBranch, list[FlowBranch]]:
+        """(branch whose flow is returned, branch feeding F2D, branches to run)."""
+        if self.teacher is None:
+            return self.flow_branch, self.flow_branch, [self.flow_branch]
+        teacher = self.teacher.teacher
+        if not self.training:
+            return teacher, teacher, [teacher]
+        return self.flow_branch, teacher, [self.flow_branch, teacher]
+
+    def _run(
+        self, image_t: torch.Tensor, image_t1: torch.Tensor, backward: bool, with_disp_t1: bool
+    ) -> FlowDepthOutput:
+        batch = image_t.shape[0]
+        pairing = FramePairing(batch, bidirectional=backward or self.f2d is not None)
+        features = self.encoder(torch.cat([image_t, image_t1]))
+        output_branch, f2d_branch, running = self._branches()
+        states = {id(branch): BranchState() for branch in running}
+
+        x = features[-1]
+        disps: list[torch.Tensor] = []
+        for flow_level, depth_level in enumerate((4, 3, 2, 1)):
+            depth_feature = self.depth_decoder.level_feature(depth_level, x)
+            results = {}
+            for branch in running:
+                no_grad = branch is not self.flow_branch and self.training
+                with torch.no_grad() if no_grad else contextlib.nullcontext():
+                    results[id(branch)] = branch.step(
+                        flow_level,
+                        features[depth_level],
+                        depth_feature if self.config.d2f else None,
+                        pairing,
+                        states[id(branch)],
+                    )
+            if self.f2d is not None:
+                fed = results[id(f2d_branch)]
+                depth_feature = self.f2d[flow_level](depth_feature, fed.first, fed.second, fed.flow)
+            x, disp = self.depth_decoder.level_output(depth_level, depth_feature, features)
+            if disp is not None:
+                disps.insert(0, disp)
+        if not with_disp_t1:
+            x = x[:batch]
+        x, disp = self.depth_decoder.level_output(
+            0, self.depth_decoder.level_feature(0, x), features
+        )
+        disps.insert(0, disp)
+
+        state = states[id(output_branch)]
+        flows = state.flows[::-1]
+        flows.insert(0, upsample_flow(flows[0], 4))
+        masks = state.mask_pyramid[::-1] if self.config.dual_head else None
+        return FlowDepthOutput(
+            disp_t=[d[:batch] for d in disps],
+            disp_t1=[d[batch:] for d in disps] if with_disp_t1 else [],
+            flow=[f[:batch] for f in flows],
+            flow_backward=[f[batch:] for f in flows] if backward else None,
+            masks_t=None if masks is None else [m[:batch] for m in masks],
+            masks_t1=None if masks is None else [m[batch:] for m in masks],
+        )
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Trainable parameters as the paper counts them: no pose net, no EMA teacher copy.
+
+    For a :class:`FlowDepthNet` this is the size of :meth:`FlowDepthNet.parameter_groups`;
+    for any other module, its parameters that require gradients.
+    """
+    if isinstance(model, FlowDepthNet):
+        unique = {id(p): p for group in model.parameter_groups().values() for p in group}
+        return sum(p.numel() for p in unique.values())
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+__all__ = ["FlowDepthNet", "FlowDepthOutput", "ModelConfig", "count_parameters"]
