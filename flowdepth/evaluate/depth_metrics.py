@@ -128,10 +128,11 @@ def _to_numpy_2d(x: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
     if isinstance(x, torch.Tensor):
         x = x.detach().to("cpu", torch.float64).numpy()
     x = np.asarray(x, dtype=np.float64)
-    x = np.squeeze(x)
+    while x.ndim > 2 and x.shape[0] == 1:  # leading batch / channel dims
+        x = x[0]
     if x.ndim != 2:
         raise ValueError(
-            f"{name} must be one (H, W) map (singleton dims allowed), got shape {x.shape}"
+            f"{name} must be one (H, W) map (leading singleton dims allowed), got shape {x.shape}"
         )
     return x
 
