@@ -203,3 +203,56 @@ def test_flo_ground_truth_against_itself(shared_data):
     metrics = FlowMetrics()
     metrics.update(np.where(valid[..., None], gt, 0.0), gt, valid)
     assert metrics.compute()["epe"] == 0.0
+
+
+def _devkit_interpolate_background(flow: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """A line-by-line port of io_flow.h's FlowImage::interpolateBackground (the oracle)."""
+    f, ok = flow.copy(), valid.copy()
+    height, width = ok.shape
+    for v in range(height):
+        count = 0
+        for u in range(width):
+            if ok[v, u]:
+                if count >= 1:
+                    u1, u2 = u - count, u - 1
+                    if u1 > 0 and u2 < width - 1:
+                        ipol = np.minimum(f[v, u1 - 1], f[v, u2 + 1])
+                        for uc in range(u1, u2 + 1):
+                            f[v, uc] = ipol
+                            ok[v, uc] = True
+                count = 0
+            else:
+                count += 1
+        for u in range(width):
+            if ok[v, u]:
+                for u2 in range(u):
+                    f[v, u2], ok[v, u2] = f[v, u], True
+                break
+        for u in range(width - 1, -1, -1):
+            if ok[v, u]:
+                for u2 in range(u + 1, width):
+                    f[v, u2], ok[v, u2] = f[v, u], True
+                break
+    for u in range(width):
+        for v in range(height):
+            if ok[v, u]:
+                for v2 in range(v):
+                    f[v2, u], ok[v2, u] = f[v, u], True
+                break
+        for v in range(height - 1, -1, -1):
+            if ok[v, u]:
+                for v2 in range(v + 1, height):
+                    f[v2, u], ok[v2, u] = f[v, u], True
+                break
+    return f
+
+
+@pytest.mark.parametrize("density", [0.05, 0.3, 0.8])
+def test_interpolate_background_matches_devkit_port(density):
+    rng = np.random.default_rng(int(density * 100))
+    flow = rng.normal(0, 10, size=(23, 31, 2))
+    valid = rng.random((23, 31)) < density
+    valid[5] = False  # an all-invalid interior row
+    assert np.array_equal(
+        interpolate_background(flow, valid), _devkit_interpolate_background(flow, valid)
+    )

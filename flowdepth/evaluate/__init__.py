@@ -8,6 +8,7 @@ from .depth_metrics import (
     evaluate_depth,
     garg_crop_bounds,
 )
+from .flow_files import evaluate_flow_files, evaluate_kitti_flow_folder, read_flow_any
 from .flow_metrics import FlowMetrics, interpolate_background, resize_flow
 from .report import TABLE_KEYS, format_table, write_csv, write_json
 from .speed import measure_fps
@@ -20,10 +21,13 @@ __all__ = [
     "compute_depth_errors",
     "eigen_mask",
     "evaluate_depth",
+    "evaluate_flow_files",
+    "evaluate_kitti_flow_folder",
     "format_table",
     "garg_crop_bounds",
     "interpolate_background",
     "measure_fps",
+    "read_flow_any",
     "resize_flow",
     "write_csv",
     "write_json",
