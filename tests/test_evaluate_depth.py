@@ -198,3 +198,12 @@ def test_as_dict_is_flat():
     gt = np.full((10, 10), 10.0)
     d = evaluate_depth([gt], [gt], pred_type="depth", garg_crop=False).as_dict()
     assert set(DEPTH_METRIC_NAMES) <= set(d) and d["num_images"] == 1 and d["ratio_median"] == 1.0
+
+
+def test_accepts_monodepth2_style_object_array_of_gt():
+    # gt_depths.npz["data"] is an object array of (H, W) maps of different sizes
+    gts = np.empty(2, dtype=object)
+    gts[0], gts[1] = np.full((10, 12), 10.0), np.full((8, 16), 20.0)
+    preds = np.full((2, 1, 4, 6), 0.1)  # a batch of scaled disparities (depth 10 m)
+    result = evaluate_depth(preds, gts, median_scaling=False, garg_crop=False)
+    assert result.per_image[:, 0] == pytest.approx([0.0, 0.5])

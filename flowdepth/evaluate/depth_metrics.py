@@ -196,7 +196,9 @@ def evaluate_depth(
         gt_depths: N ground-truth depth maps (H_i, W_i) in metres, 0 where unknown.
         median_scaling: per-image median ratio scaling (turn off for scale-aware models).
         min_depth, max_depth: GT validity range (1e-3, 80).
-        garg_crop: apply the Garg crop (the Eigen split); off leaves only the GT depth range mask.
+        garg_crop: apply the Garg crop (the Eigen split); off leaves only the GT depth range mask
+            (monodepth2's other splits mask ``gt > 0`` only: pass ``min_depth=0,
+            max_depth=np.inf`` for that).
         min_pred_depth, max_pred_depth: clipping range of the final prediction.
         pred_depth_scale_factor: fixed factor applied before median scaling (5.4 for stereo).
 
