@@ -25,7 +25,7 @@ def _triton_import_error() -> str | None:
         try:
             importlib.import_module("triton")
             importlib.import_module("triton.language")
-        except Exception as error:  # noqa: BLE001 - any import failure means "unavailable"
+        except Exception as error:  # any failure (also a broken install) means unavailable
             _import_error = f"triton is not importable ({type(error).__name__}: {error})"
         _imported = True
     return _import_error
@@ -87,6 +87,18 @@ def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:
     return impl(flow)
 
 
+def warp_correlation(
+    f1: torch.Tensor,
+    f2: torch.Tensor,
+    flow: torch.Tensor,
+    max_displacement: int = 4,
+    dilation_patch: int = 1,
+) -> torch.Tensor:
+    """correlation(f1, backward_warp(f2, flow)) (composed, the warped f2 is materialised);
+    f1, f2: (B, C, H, W), flow: (B, 2, H, W) -> (B, D*D, H, W)."""
+    return correlation(f1, backward_warp(f2, flow), max_displacement, dilation_patch)
+
+
 def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
     """features (B, C, H, W), masks (B, K, H, W) -> (B, K*C, H, W), out[:, k*C+c] = m_k * f_c."""
     from ._dual_head import dual_head_product as impl
@@ -102,4 +114,5 @@ __all__ = [
     "dual_head_product",
     "interpreting",
     "is_available",
+    "warp_correlation",
 ]

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import torch
 import triton
-from torch.library import triton_op
 
 from ._correlation_kernels import correlation_backward_kernel, correlation_forward_kernel
-from ._runtime import accumulator_dtype, launch, next_power_of_2
+from ._runtime import accumulator_dtype, kernel_op, launch, next_power_of_2
 
 
 def _forward(
@@ -118,14 +117,14 @@ def _gather_backward(
     return grad_in
 
 
-@triton_op("flowdepth_ops_triton::correlation", mutates_args=())
+@kernel_op("flowdepth_ops_triton::correlation")
 def correlation_op(
     f1: torch.Tensor, f2: torch.Tensor, max_displacement: int, dilation_patch: int
 ) -> torch.Tensor:
     return _forward(f1, f2, None, None, max_displacement, dilation_patch)
 
 
-@triton_op("flowdepth_ops_triton::correlation_backward", mutates_args=())
+@kernel_op("flowdepth_ops_triton::correlation_backward")
 def correlation_backward_op(
     grad: torch.Tensor,
     f1: torch.Tensor,
@@ -139,7 +138,7 @@ def correlation_backward_op(
     return grad_f1, grad_f2
 
 
-@triton_op("flowdepth_ops_triton::dual_head_correlation", mutates_args=())
+@kernel_op("flowdepth_ops_triton::dual_head_correlation")
 def dual_head_correlation_op(
     f1: torch.Tensor,
     m1: torch.Tensor,
@@ -151,7 +150,7 @@ def dual_head_correlation_op(
     return _forward(f1, f2, m1, m2, max_displacement, dilation_patch)
 
 
-@triton_op("flowdepth_ops_triton::dual_head_correlation_backward", mutates_args=())
+@kernel_op("flowdepth_ops_triton::dual_head_correlation_backward")
 def dual_head_correlation_backward_op(
     grad: torch.Tensor,
     f1: torch.Tensor,

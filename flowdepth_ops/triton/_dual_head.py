@@ -11,9 +11,8 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
-from torch.library import triton_op
 
-from ._runtime import accumulator_dtype, launch
+from ._runtime import accumulator_dtype, kernel_op, launch
 
 _BLOCK_P = 256
 
@@ -66,7 +65,7 @@ def dual_head_product_backward_kernel(
         tl.store(grad_in + (b * C + row) * hw + ps, acc.to(grad_in.dtype.element_ty), mask=ok)
 
 
-@triton_op("flowdepth_ops_triton::dual_head_product", mutates_args=())
+@kernel_op("flowdepth_ops_triton::dual_head_product")
 def dual_head_product_op(features: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
     features, masks = features.contiguous(), masks.contiguous()
     batch, channels, height, width = features.shape
@@ -109,7 +108,7 @@ def _reduce(grad, other, result, channels, heads, rows, for_masks):
     return result
 
 
-@triton_op("flowdepth_ops_triton::dual_head_product_backward", mutates_args=())
+@kernel_op("flowdepth_ops_triton::dual_head_product_backward")
 def dual_head_product_backward_op(
     grad: torch.Tensor, features: torch.Tensor, masks: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -11,7 +11,7 @@ import torch
 import triton
 import triton.language as tl
 from torch._subclasses.fake_tensor import is_fake
-from torch.library import wrap_triton
+from torch.library import custom_op, triton_op, wrap_triton
 
 
 def interpreting() -> bool:
@@ -34,6 +34,26 @@ def launch(kernel, grid, *args, **meta) -> None:
     if interpreting() and any(isinstance(a, torch.Tensor) and is_fake(a) for a in args):
         return
     wrap_triton(kernel)[grid](*args, **meta)
+
+
+def kernel_op(name: str):
+    """Register ``fn`` (which allocates outputs and launches kernels via :func:`launch`) as the
+    operator ``name``, with ``fn`` itself as its fake kernel.
+
+    On a GPU this is ``torch.library.triton_op``: torch.compile decomposes the op and sees the
+    kernels. In the interpreter it is an opaque ``custom_op`` instead: decomposing would trace
+    ``fn`` on fake tensors, where an interpreted kernel cannot be recorded, and the compiled graph
+    would lose it. Eager behaviour, schema and autograd are the same either way.
+    """
+
+    def decorate(fn):
+        if not interpreting():
+            return triton_op(name, mutates_args=())(fn)
+        op = custom_op(name, mutates_args=())(fn)
+        op.register_fake(fn)
+        return op
+
+    return decorate
 
 
 def autotune_configs(gpu_configs: list[dict], interpreter_config: dict) -> list[triton.Config]:

@@ -17,9 +17,8 @@ from __future__ import annotations
 
 import torch
 import triton
-from torch.library import triton_op
 
-from ._runtime import accumulator_dtype, launch
+from ._runtime import accumulator_dtype, kernel_op, launch
 from ._warp_kernels import (
     warp_corner_kernel,
     warp_forward_kernel,
@@ -35,7 +34,7 @@ _GATHER_BLOCK_C = 16
 _MASK_BLOCK_P = 256
 
 
-@triton_op("flowdepth_ops_triton::backward_warp", mutates_args=())
+@kernel_op("flowdepth_ops_triton::backward_warp")
 def backward_warp_op(x: torch.Tensor, flow: torch.Tensor, padding_mode: str) -> torch.Tensor:
     x, flow = x.contiguous(), flow.contiguous()
     batch, channels, height, width = x.shape
@@ -131,7 +130,7 @@ def _grad_x(grad, x, flow, border: bool) -> torch.Tensor:
     return grad_x
 
 
-@triton_op("flowdepth_ops_triton::backward_warp_backward", mutates_args=())
+@kernel_op("flowdepth_ops_triton::backward_warp_backward")
 def backward_warp_backward_op(
     grad: torch.Tensor, x: torch.Tensor, flow: torch.Tensor, padding_mode: str
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -157,7 +156,7 @@ def _warp_grad(ctx, grad):
 backward_warp_op.register_autograd(_warp_grad, setup_context=_setup_warp)
 
 
-@triton_op("flowdepth_ops_triton::backward_warp_mask", mutates_args=())
+@kernel_op("flowdepth_ops_triton::backward_warp_mask")
 def backward_warp_mask_op(flow: torch.Tensor) -> torch.Tensor:
     flow = flow.contiguous()
     batch, _, height, width = flow.shape

@@ -24,7 +24,10 @@ _PIXEL_CONFIGS = autotune_configs(
 
 @triton.jit
 def _sample_point(flow, b, ps, p_ok, H, W, BORDER: tl.constexpr, ACC: tl.constexpr):
-    """Sample coordinates of target pixels ``ps`` (flat) and the clip gradient of each axis."""
+    """Sample coordinates of target pixels ``ps`` (flat) and the clip gradient of each axis.
+
+    H and W may arrive as Python ints (triton specialises an int argument equal to 1), so
+    they are only ever combined with float literals here, never ``.to()``-converted."""
     hw = H * W
     py = ps // W
     px = ps % W
@@ -36,14 +39,14 @@ def _sample_point(flow, b, ps, p_ok, H, W, BORDER: tl.constexpr, ACC: tl.constex
         # grid_sample's clip_coordinates_set_grad: the border itself counts as clipped.
         clip_x = ((sx > 0) & (sx < W - 1)).to(ACC)
         clip_y = ((sy > 0) & (sy < H - 1)).to(ACC)
-        sx = tl.minimum(tl.maximum(sx, 0.0), (W - 1).to(ACC))
-        sy = tl.minimum(tl.maximum(sy, 0.0), (H - 1).to(ACC))
+        sx = tl.minimum(tl.maximum(sx, 0.0), W - 1.0)
+        sy = tl.minimum(tl.maximum(sy, 0.0), H - 1.0)
     else:
         clip_x = tl.full(sx.shape, 1.0, ACC)
         clip_y = tl.full(sy.shape, 1.0, ACC)
         # Far-away samples read nothing either way; clamping keeps floor() in int range.
-        sx = tl.minimum(tl.maximum(sx, -2.0), (W + 1).to(ACC))
-        sy = tl.minimum(tl.maximum(sy, -2.0), (H + 1).to(ACC))
+        sx = tl.minimum(tl.maximum(sx, -2.0), W + 1.0)
+        sy = tl.minimum(tl.maximum(sy, -2.0), H + 1.0)
     return sx, sy, clip_x, clip_y
 
 

@@ -1,0 +1,369 @@
+"""Triton backend against the reference oracle: forward values and gradients of every op.
+
+Without CUDA the kernels run on CPU tensors in triton's interpreter. ``TRITON_INTERPRET=1`` must
+be in the environment when triton itself is first imported (its ``tl`` helpers are built then),
+so this module sets it around that import at collection time, and again while its own tests run;
+other modules never see it. A launch takes a fraction of a second there, so the shapes are tiny. With CUDA the same tests run on the GPU, plus the ``gpu``-marked ones
+(float16/bfloat16, ``torch.compile`` with inductor, bitwise determinism).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from flowdepth_ops import reference
+
+CUDA = torch.cuda.is_available()
+
+
+def _import_triton():
+    if CUDA or "triton" in sys.modules:
+        return pytest.importorskip("triton", reason="triton is not installed")
+    previous = os.environ.get("TRITON_INTERPRET")
+    os.environ["TRITON_INTERPRET"] = "1"
+    try:
+        return pytest.importorskip("triton", reason="triton is not installed")
+    finally:
+        if previous is None:
+            del os.environ["TRITON_INTERPRET"]
+        else:
+            os.environ["TRITON_INTERPRET"] = previous
+
+
+triton = _import_triton()
+DEVICE = "cuda" if CUDA else "cpu"
+pytestmark = pytest.mark.triton
+gpu = pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def backend():
+    """flowdepth_ops.triton with its kernels loaded in interpreter mode when there is no GPU."""
+    with pytest.MonkeyPatch.context() as patch:
+        if not CUDA:
+            patch.setenv("TRITON_INTERPRET", "1")
+        import flowdepth_ops.triton as triton_backend
+        from flowdepth_ops.triton import _correlation, _dual_head, _warp, _warp_kernels
+
+        available, reason = triton_backend.is_available()
+        if not available:
+            pytest.skip(reason)
+        interpreted = [triton.language.standard.zeros, _warp_kernels.warp_mask_kernel]
+        if not CUDA and any(type(f).__name__ != "InterpretedFunction" for f in interpreted):
+            pytest.skip(
+                "triton was imported before TRITON_INTERPRET was set (run this module first)"
+            )
+        del _correlation, _dual_head, _warp
+        yield triton_backend
+
+
+def _randn(*shape, dtype=torch.float32, scale=1.0):
+    return (torch.randn(*shape, dtype=dtype) * scale).to(DEVICE).requires_grad_()
+
+
+def _check(fast_fn, reference_fn, inputs, atol=1e-5, rtol=1e-4):
+    """Forward of both functions and the gradients of a random cotangent must agree."""
+    fast = fast_fn(*inputs)
+    expected = reference_fn(*inputs)
+    assert fast.shape == expected.shape and fast.dtype == expected.dtype
+    torch.testing.assert_close(fast, expected, atol=atol, rtol=rtol)
+    differentiable = [t for t in inputs if isinstance(t, torch.Tensor) and t.requires_grad]
+    if not differentiable or not expected.requires_grad:
+        return
+    cotangent = torch.randn_like(expected)
+    fast_grads = torch.autograd.grad(fast, differentiable, cotangent)
+    expected_grads = torch.autograd.grad(expected, differentiable, cotangent)
+    for got, want in zip(fast_grads, expected_grads, strict=True):
+        torch.testing.assert_close(got, want, atol=atol, rtol=rtol)
+
+
+# (B, C, H, W, max_displacement, dilation_patch): odd sizes; a reach larger than the image so
+# whole displacement planes are masked; max_displacement 0 (the F2D form).
+CORRELATION_CASES = [
+    (2, 3, 5, 7, 0, 1),
+    (1, 3, 6, 9, 4, 1),
+    (1, 2, 7, 5, 2, 2),
+    (1, 2, 3, 4, 4, 2),
+]
+
+
+@pytest.mark.parametrize("case", CORRELATION_CASES, ids=str)
+def test_correlation_matches_reference(backend, case):
+    torch.manual_seed(0)
+    batch, channels, height, width, displacement, dilation = case
+    f1 = _randn(batch, channels, height, width)
+    f2 = _randn(batch, channels, height, width)
+    _check(backend.correlation, reference.correlation, (f1, f2, displacement, dilation))
+
+
+def test_correlation_non_contiguous_float64(backend):
+    torch.manual_seed(1)
+    f1 = torch.randn(1, 5, 4, 3, dtype=torch.float64).permute(0, 3, 2, 1).to(DEVICE)  # (1,3,4,5)
+    f2 = torch.randn(1, 3, 4, 5, dtype=torch.float64).to(DEVICE)
+    f2 = f2.to(memory_format=torch.channels_last)
+    f1.requires_grad_()
+    f2.requires_grad_()
+    assert not f1.is_contiguous() and not f2.is_contiguous()
+    _check(backend.correlation, reference.correlation, (f1, f2, 1, 1), atol=1e-12, rtol=1e-10)
+
+
+def test_correlation_empty_inputs(backend):
+    empty_batch = torch.randn(0, 3, 4, 5, device=DEVICE)
+    assert backend.correlation(empty_batch, empty_batch, 2).shape == (0, 25, 4, 5)
+    no_channels = torch.randn(2, 0, 4, 5, device=DEVICE)
+    out = backend.correlation(no_channels, no_channels, 1)
+    torch.testing.assert_close(out, reference.correlation(no_channels, no_channels, 1))
+
+
+@pytest.mark.parametrize("case", [(2, 3, 5, 6, 1, 1), (1, 4, 5, 7, 2, 2)], ids=str)
+def test_dual_head_correlation_matches_composition(backend, case):
+    torch.manual_seed(2)
+    batch, channels, height, width, displacement, dilation = case
+    f1, f2 = _randn(batch, channels, height, width), _randn(batch, channels, height, width)
+    m1 = torch.rand(batch, 2, height, width, device=DEVICE, requires_grad=True)
+    m2 = torch.rand(batch, 2, height, width, device=DEVICE, requires_grad=True)
+    _check(
+        backend.dual_head_correlation,
+        reference.dual_head_correlation,
+        (f1, m1, f2, m2, displacement, dilation),
+    )
+
+
+def test_dual_head_product_matches_reference(backend):
+    torch.manual_seed(3)
+    features = torch.randn(2, 5, 7, 3, device=DEVICE).transpose(2, 3).requires_grad_()
+    masks = torch.rand(2, 3, 3, 7, device=DEVICE, requires_grad=True)  # K = 3 heads
+    _check(backend.dual_head_product, reference.dual_head_product, (features, masks))
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_backward_warp_matches_reference(backend, padding_mode):
+    torch.manual_seed(4)
+    x = _randn(2, 3, 5, 7)
+    flow = _randn(2, 2, 5, 7, scale=3.0)  # a good share of samples leaves the image
+    _check(
+        lambda a, b: backend.backward_warp(a, b, padding_mode),
+        lambda a, b: reference.backward_warp(a, b, padding_mode),
+        (x, flow),
+    )
+
+
+def test_backward_warp_many_targets_per_source(backend):
+    """Flow that contracts the image onto a few pixels: long, uneven per-source gather lists."""
+    torch.manual_seed(5)
+    height, width = 6, 8
+    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    towards_centre = torch.stack((3.3 - xs, 2.6 - ys)).float() * 0.9
+    flow = (towards_centre + 0.2 * torch.randn(2, 2, height, width)).to(DEVICE).requires_grad_()
+    x = _randn(2, 4, height, width)
+    _check(backend.backward_warp, reference.backward_warp, (x, flow))
+
+
+@pytest.mark.parametrize("shape", [(1, 2, 1, 6), (1, 2, 4, 1)], ids=str)
+def test_backward_warp_size_one_dimension(backend, shape):
+    torch.manual_seed(6)
+    x = _randn(*shape)
+    flow = _randn(shape[0], 2, *shape[2:])
+    for mode in ("zeros", "border"):
+        _check(
+            lambda a, b, m=mode: backend.backward_warp(a, b, m),
+            lambda a, b, m=mode: reference.backward_warp(a, b, m),
+            (x, flow),
+        )
+
+
+def test_backward_warp_grad_is_reproducible(backend):
+    torch.manual_seed(7)
+    x, flow = _randn(1, 3, 5, 6), _randn(1, 2, 5, 6, scale=2.0)
+    cotangent = torch.randn(1, 3, 5, 6, device=DEVICE)
+    first = torch.autograd.grad(backend.backward_warp(x, flow), (x, flow), cotangent)
+    second = torch.autograd.grad(backend.backward_warp(x, flow), (x, flow), cotangent)
+    for a, b in zip(first, second, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_backward_warp_mask_matches_reference_on_the_border(backend):
+    height, width = 4, 5
+    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    # Samples exactly on the first/last pixel centre (inside) and a hair beyond (outside).
+    to_left_edge = torch.stack((-xs.float(), torch.zeros(height, width)))
+    to_bottom_edge = torch.stack((torch.zeros(height, width), (height - 1 - ys).float()))
+    beyond = to_left_edge - 1e-3
+    flow = torch.stack((to_left_edge, to_bottom_edge, beyond, 4 * torch.randn(2, height, width)))
+    flow = flow.to(DEVICE)
+    mask = backend.backward_warp_mask(flow)
+    torch.testing.assert_close(mask, reference.backward_warp_mask(flow), atol=0, rtol=0)
+    assert mask[0].all() and mask[1].all() and not mask[2].any()
+
+
+def test_backward_warp_mask_is_not_differentiable(backend):
+    flow = _randn(1, 2, 3, 4)
+    assert not backend.backward_warp_mask(flow).requires_grad
+
+
+def test_warp_correlation_matches_reference(backend):
+    torch.manual_seed(13)
+    f1, f2, flow = _randn(1, 3, 4, 6), _randn(1, 3, 4, 6), _randn(1, 2, 4, 6, scale=2.0)
+    _check(backend.warp_correlation, reference.warp_correlation, (f1, f2, flow, 1, 1))
+
+
+def _op_samples():
+    torch.manual_seed(8)
+    f1, f2, flow = (torch.randn(1, 2, 3, 4, device=DEVICE, requires_grad=True) for _ in range(3))
+    masks = torch.rand(1, 2, 3, 4, device=DEVICE, requires_grad=True)
+    return [
+        ("correlation", (f1, f2, 1, 1)),
+        ("dual_head_correlation", (f1, masks, f2, masks, 1, 2)),
+        ("backward_warp", (f1, flow, "border")),
+        ("backward_warp_mask", (flow.detach(),)),
+        ("dual_head_product", (f1, masks)),
+    ]
+
+
+@pytest.mark.parametrize("index", range(5), ids=[name for name, _ in _op_samples()])
+def test_opcheck(backend, index):
+    """Schema, autograd registration, fake kernel and AOT dispatch of every registered op."""
+    name, args = _op_samples()[index]
+    op = getattr(torch.ops.flowdepth_ops_triton, name).default
+    torch.library.opcheck(op, args)
+
+
+def test_compile_fullgraph_forward_and_backward(backend):
+    """The ops trace with fullgraph=True (aot_eager here: no C++ compiler needed)."""
+    torch.manual_seed(9)
+    f1, f2, masks = _randn(1, 2, 4, 5), _randn(1, 2, 4, 5), _randn(1, 2, 4, 5)
+    flow = _randn(1, 2, 4, 5)
+
+    def head(ops, a, b, m, flow):
+        warped = ops.backward_warp(b, flow) * ops.backward_warp_mask(flow)
+        cost = ops.correlation(a, warped, 1) + ops.dual_head_correlation(a, m, warped, m, 1)
+        return cost.sum() + ops.dual_head_product(a, m).square().sum()
+
+    compiled = torch.compile(lambda *t: head(backend, *t), fullgraph=True, backend="aot_eager")
+    inputs = (f1, f2, masks, flow)
+    got = compiled(*inputs)
+    want = head(reference, *inputs)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    for g, w in zip(
+        torch.autograd.grad(got, inputs), torch.autograd.grad(want, inputs), strict=True
+    ):
+        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-4)
+
+
+def test_import_does_not_import_triton():
+    code = (
+        "import sys, flowdepth_ops, flowdepth_ops.triton; "
+        "assert 'triton' not in sys.modules, 'triton was imported'"
+    )
+    environment = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    subprocess.run([sys.executable, "-c", code], check=True, env=environment)
+
+
+@pytest.mark.skipif(CUDA, reason="on a GPU the script runs for real (benchmarks/gpu_check.py)")
+def test_gpu_check_dry_run_agrees_with_reference():
+    """The GPU check script runs end to end in the interpreter; its error column is tiny."""
+    environment = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"
+    done = subprocess.run(
+        [sys.executable, str(script), "--dry-run"],
+        capture_output=True,
+        text=True,
+        env=environment,
+        timeout=120,
+        check=True,
+    )
+    rows = [line.split() for line in done.stdout.splitlines() if line.startswith("tiny")]
+    assert len(rows) == 6, done.stdout
+    assert all(float(row[-1]) < 1e-5 for row in rows), done.stdout
+
+
+@pytest.mark.skipif(CUDA, reason="only meaningful without a CUDA device")
+def test_is_available_explains_missing_cuda(backend, monkeypatch):
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    available, reason = backend.is_available()
+    assert not available and "CUDA" in reason
+
+
+# ---- CUDA only ------------------------------------------------------------------------------
+
+
+@gpu
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=str)
+def test_half_precision_within_tolerance(backend, dtype):
+    """Half inputs, float32 accumulation: compare with the float32 reference on the same values."""
+    torch.manual_seed(10)
+    tol = {"atol": 2e-2, "rtol": 2e-2} if dtype == torch.float16 else {"atol": 8e-2, "rtol": 5e-2}
+    f1, f2 = (torch.randn(2, 64, 24, 40, device="cuda").to(dtype) for _ in range(2))
+    m1, m2 = (torch.rand(2, 2, 24, 40, device="cuda").to(dtype) for _ in range(2))
+    flow = (torch.randn(2, 2, 24, 40, device="cuda") * 4).to(dtype)
+    cases = [
+        (backend.correlation, reference.correlation, (f1, f2, 4, 1)),
+        (backend.dual_head_correlation, reference.dual_head_correlation, (f1, m1, f2, m2, 4, 1)),
+        (backend.backward_warp, reference.backward_warp, (f1, flow)),
+        (backend.dual_head_product, reference.dual_head_product, (f1, m1)),
+    ]
+    for fast_fn, reference_fn, args in cases:
+        half = [a.clone().requires_grad_() if isinstance(a, torch.Tensor) else a for a in args]
+        full = [
+            a.float().clone().requires_grad_() if isinstance(a, torch.Tensor) else a for a in args
+        ]
+        got = fast_fn(*half)
+        want = reference_fn(*full)
+        assert got.dtype == dtype
+        torch.testing.assert_close(got.float(), want, **tol)
+        cotangent = torch.randn_like(want)
+        got_grads = torch.autograd.grad(
+            got, [a for a in half if isinstance(a, torch.Tensor)], cotangent.to(dtype)
+        )
+        want_grads = torch.autograd.grad(
+            want, [a for a in full if isinstance(a, torch.Tensor)], cotangent
+        )
+        for g, w in zip(got_grads, want_grads, strict=True):
+            scale = w.abs().max().clamp_min(1.0)
+            torch.testing.assert_close(g.float() / scale, w / scale, **tol)
+
+
+@gpu
+@pytest.mark.gpu
+def test_compile_inductor_fullgraph_on_cuda(backend):
+    torch.manual_seed(11)
+    f1, f2, m = (torch.randn(2, 32, 20, 64, device="cuda", requires_grad=True) for _ in range(3))
+    flow = (torch.randn(2, 2, 20, 64, device="cuda") * 3).requires_grad_()
+
+    def head(ops, a, b, m, flow):
+        warped = ops.backward_warp(b, flow)
+        return ops.correlation(a, warped, 4).sum() + ops.dual_head_product(a, m[:, :2]).sum()
+
+    compiled = torch.compile(lambda *t: head(backend, *t), fullgraph=True)
+    inputs = (f1, f2, m, flow)
+    got, want = compiled(*inputs), head(reference, *inputs)
+    torch.testing.assert_close(got, want, atol=1e-3, rtol=1e-4)
+    for g, w in zip(
+        torch.autograd.grad(got, inputs), torch.autograd.grad(want, inputs), strict=True
+    ):
+        torch.testing.assert_close(g, w, atol=1e-4, rtol=1e-3)
+
+
+@gpu
+@pytest.mark.gpu
+def test_backward_is_bitwise_deterministic_on_cuda(backend):
+    torch.manual_seed(12)
+    f1, f2 = (torch.randn(4, 64, 40, 128, device="cuda", requires_grad=True) for _ in range(2))
+    flow = (torch.randn(4, 2, 40, 128, device="cuda") * 8).requires_grad_()
+    cotangent_corr = torch.randn(4, 81, 40, 128, device="cuda")
+    cotangent_warp = torch.randn(4, 64, 40, 128, device="cuda")
+
+    def grads():
+        corr = torch.autograd.grad(backend.correlation(f1, f2), (f1, f2), cotangent_corr)
+        warp = torch.autograd.grad(backend.backward_warp(f1, flow), (f1, flow), cotangent_warp)
+        return (*corr, *warp)
+
+    for a, b in zip(grads(), grads(), strict=True):
+        assert torch.equal(a, b)
