@@ -137,6 +137,23 @@ def test_level_weights_scale_the_photometric_terms():
     torch.testing.assert_close(weighted.detach(), expected)
 
 
+def test_the_models_pyramid_layout_works_and_tiny_levels_are_skipped_by_default():
+    # FlowDepthOutput.flow: full resolution, then 1/4 ... 1/64, each in its own pixels.
+    height, width = 64, 128
+    sizes = [(height, width)] + [(height >> k, width >> k) for k in range(2, 7)]
+    image1 = torch.rand(2, 3, height, width, dtype=torch.float64)
+    image2 = torch.roll(image1, 1, dims=3)
+    flows_fw = [torch.ones(2, 2, h, w, dtype=torch.float64) * w / width for h, w in sizes]
+    flows_bw = [-f for f in flows_fw]
+    loss, terms = unsupervised_flow_loss(image1, image2, flows_fw, flows_bw)
+    assert torch.isfinite(loss)
+    evaluated = sorted(k for k in terms if k.startswith("photometric_level"))
+    assert evaluated == [f"photometric_level{k}" for k in range(3)]  # 64x128, 16x32, 8x16
+    supervised, supervised_terms = supervised_flow_loss(flows_fw, flows_fw[0])
+    assert supervised.item() == pytest.approx(0.0, abs=1e-12)
+    assert "epe_level5" not in supervised_terms  # six levels, five weights
+
+
 def test_census_loss_ignores_a_brightness_change():
     image = texture() * 0.8
     brighter = image + 0.15
@@ -250,3 +267,31 @@ def test_supervised_argument_errors():
         supervised_flow_loss(
             [constant_flow(0, 0)], constant_flow(0, 0), torch.ones(1, 2, HEIGHT, WIDTH)
         )
+
+
+@pytest.mark.parametrize("pair", ["0000000", "0000001"])
+@pytest.mark.parametrize("census", [False, True])
+def test_ground_truth_flow_explains_real_flyingchairs_frames_best(shared_data, pair, census):
+    import numpy as np
+
+    from flowdepth.data.flow_io import read_flo
+    from flowdepth.data.png import read_image
+
+    folder = shared_data / "flyingchairs"
+
+    def image(name):
+        pixels = read_image(folder / f"{pair}-{name}.ppm").astype(np.float64) / 255
+        return torch.from_numpy(pixels).permute(2, 0, 1).unsqueeze(0)
+
+    # Half resolution (flow halved too) keeps the 49-channel census transform fast.
+    image1, image2 = (F.avg_pool2d(image(name), 2) for name in ("img0", "img1"))
+    gt = torch.from_numpy(read_flo(folder / f"{pair}-gt.flo").copy()).permute(2, 0, 1)
+    gt = F.avg_pool2d(gt.unsqueeze(0).double(), 2) / 2
+
+    def loss_for(flow):
+        return unsupervised_flow_loss(image1, image2, [flow], smooth_weight=0.0, census=census)[0]
+
+    at_gt, halfway, zero = loss_for(gt), loss_for(0.5 * gt), loss_for(torch.zeros_like(gt))
+    assert at_gt < halfway < zero
+    assert at_gt < 0.7 * zero
+    assert supervised_flow_loss([gt], gt)[0].item() == 0

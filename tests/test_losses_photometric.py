@@ -61,6 +61,8 @@ def test_photometric_error_rejects_mismatched_shapes():
         photometric_error(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 5))
     with pytest.raises(ValueError, match="x must have shape"):
         ssim(torch.rand(3, 4, 4), torch.rand(3, 4, 4))
+    with pytest.raises(ValueError, match="H, W >= 2"):
+        ssim(torch.rand(1, 3, 1, 4), torch.rand(1, 3, 1, 4))
 
 
 def test_census_ignores_brightness_offsets_that_fool_l1():

@@ -21,6 +21,9 @@ from .smoothness import FLOW_EDGE_WEIGHT, second_order_flow_smoothness
 OCCLUSION_SCALE = 0.01
 OCCLUSION_BIAS = 0.5
 PWC_LEVEL_WEIGHTS = (0.32, 0.08, 0.02, 0.01, 0.005)
+# Default photometric weights skip levels whose smaller side is below this: their 3x3 SSIM
+# windows see mostly padding (ARFlow likewise gives its 1/64 level weight 0).
+MIN_PHOTOMETRIC_LEVEL_SIZE = 8
 
 
 def occlusion_mask(flow_fw: torch.Tensor, flow_bw: torch.Tensor) -> torch.Tensor:
@@ -106,7 +109,8 @@ def unsupervised_flow_loss(
         image1, image2: (B, 3, H, W) frames t and t+1 in [0, 1].
         flows_fw: pyramid t -> t+1, finest first (module docstring).
         flows_bw: pyramid t+1 -> t with the same shapes, or None.
-        level_weights: photometric weight per level; default 1.0 for every level.
+        level_weights: photometric weight per level; default 1.0 for every level whose
+            smaller side is at least ``MIN_PHOTOMETRIC_LEVEL_SIZE`` (8) pixels, else 0.
         smooth_weight: overall smoothness weight (ARFlow KITTI: 50).
         smooth_level_weights: smoothness weight per level; default finest level only
             (ARFlow's ``w_sm_scales = [1, 0, 0, 0, 0]``).
@@ -130,7 +134,11 @@ def unsupervised_flow_loss(
         for level, (fw, bw) in enumerate(zip(flows_fw, flows_bw, strict=True)):
             check_image_pair(f"flows_fw[{level}]", fw, f"flows_bw[{level}]", bw)
     num_levels = len(flows_fw)
-    level_weights = tuple(level_weights) if level_weights is not None else (1.0,) * num_levels
+    if level_weights is None:
+        level_weights = tuple(
+            1.0 if min(f.shape[-2:]) >= MIN_PHOTOMETRIC_LEVEL_SIZE else 0.0 for f in flows_fw
+        )
+    level_weights = tuple(level_weights)
     if smooth_level_weights is None:
         smooth_level_weights = (1.0,) + (0.0,) * (num_levels - 1)
     smooth_level_weights = tuple(smooth_level_weights)

@@ -24,6 +24,8 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         (B, C, H, W) ``clamp((1 - SSIM) / 2, 0, 1)``: 0 where the images agree.
     """
     check_image_pair("x", x, "y", y)
+    if min(x.shape[-2:]) < 2:
+        raise ValueError(f"ssim needs H, W >= 2 for its reflection padding, got {tuple(x.shape)}")
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu_x = F.avg_pool2d(x, 3, 1)
@@ -63,11 +65,10 @@ def _ternary_transform(image: torch.Tensor, patch_size: int) -> torch.Tensor:
     else:
         gray = image.mean(1, keepdim=True)
     intensities = gray * 255
-    taps = patch_size * patch_size
-    identity = torch.eye(taps, dtype=image.dtype, device=image.device)
-    patches = F.conv2d(
-        intensities, identity.view(taps, 1, patch_size, patch_size), padding=patch_size // 2
-    )
+    batch, _, height, width = intensities.shape
+    # unfold gathers the window by copying (a 49-tap identity conv costs 49x more, in float64).
+    patches = F.unfold(intensities, patch_size, padding=patch_size // 2)
+    patches = patches.view(batch, patch_size * patch_size, height, width)
     difference = patches - intensities
     return difference / torch.sqrt(0.81 + difference * difference)
 
