@@ -280,13 +280,13 @@ def test_ground_truth_flow_explains_real_flyingchairs_frames_best(shared_data, p
     folder = shared_data / "flyingchairs"
 
     def image(name):
-        pixels = read_image(folder / f"{pair}-{name}.ppm").astype(np.float64) / 255
+        pixels = read_image(folder / f"{pair}-{name}.ppm").astype(np.float32) / 255
         return torch.from_numpy(pixels).permute(2, 0, 1).unsqueeze(0)
 
     # Half resolution (flow halved too) keeps the 49-channel census transform fast.
     image1, image2 = (F.avg_pool2d(image(name), 2) for name in ("img0", "img1"))
     gt = torch.from_numpy(read_flo(folder / f"{pair}-gt.flo").copy()).permute(2, 0, 1)
-    gt = F.avg_pool2d(gt.unsqueeze(0).double(), 2) / 2
+    gt = F.avg_pool2d(gt.unsqueeze(0).float(), 2) / 2
 
     def loss_for(flow):
         return unsupervised_flow_loss(image1, image2, [flow], smooth_weight=0.0, census=census)[0]
