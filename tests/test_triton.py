@@ -121,6 +121,25 @@ def test_correlation_empty_inputs(backend):
     torch.testing.assert_close(out, reference.correlation(no_channels, no_channels, 1))
 
 
+def test_every_op_accepts_batch_zero(backend):
+    f, m, flow = (torch.randn(0, c, 3, 4, device=DEVICE, requires_grad=True) for c in (3, 2, 2))
+    outputs = [
+        backend.correlation(f, f, 1),
+        backend.dual_head_correlation(f, m, f, m, 1),
+        backend.backward_warp(f, flow),
+        backend.dual_head_product(f, m),
+    ]
+    assert [tuple(o.shape) for o in outputs] == [
+        (0, 9, 3, 4),
+        (0, 9, 3, 4),
+        (0, 3, 3, 4),
+        (0, 6, 3, 4),
+    ]
+    assert backend.backward_warp_mask(flow).shape == (0, 1, 3, 4)
+    grads = torch.autograd.grad(sum(o.sum() for o in outputs), (f, m, flow))
+    assert [tuple(g.shape) for g in grads] == [(0, 3, 3, 4), (0, 2, 3, 4), (0, 2, 3, 4)]
+
+
 @pytest.mark.parametrize("case", [(2, 3, 5, 6, 1, 1), (1, 4, 5, 7, 2, 2)], ids=str)
 def test_dual_head_correlation_matches_composition(backend, case):
     torch.manual_seed(2)
@@ -151,6 +170,30 @@ def test_backward_warp_matches_reference(backend, padding_mode):
         lambda a, b: backend.backward_warp(a, b, padding_mode),
         lambda a, b: reference.backward_warp(a, b, padding_mode),
         (x, flow),
+    )
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_backward_warp_float64_gradcheck(backend, padding_mode):
+    """float64 end to end (float64 accumulation) and the gradient against finite differences."""
+    torch.manual_seed(14)
+    x = torch.randn(1, 2, 3, 4, dtype=torch.float64, device=DEVICE, requires_grad=True)
+    # Non-integer sample points away from the border, where the bilinear map is smooth.
+    flow = torch.rand(1, 2, 3, 4, dtype=torch.float64) * 0.8 + 0.1
+    flow = (flow * torch.tensor([1.0, -1.0]).view(1, 2, 1, 1).double()).to(DEVICE)
+    flow = flow + torch.tensor([-1.0, 1.0], dtype=torch.float64, device=DEVICE).view(1, 2, 1, 1)
+    flow.requires_grad_()
+
+    def warp(a, b):
+        return backend.backward_warp(a, b, padding_mode)
+
+    assert torch.autograd.gradcheck(warp, (x, flow), fast_mode=True)
+    _check(
+        warp,
+        lambda a, b: reference.backward_warp(a, b, padding_mode),
+        (x, flow),
+        atol=1e-12,
+        rtol=1e-10,
     )
 
 
