@@ -64,11 +64,19 @@ def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zero
     Returns:
         (B, C, H, W), equal to ``grid_sample(x, grid, align_corners=True)`` with the grid
         built from ``flow``. A dimension of size 1 is padded by one pixel first so that
-        the normalised grid stays finite; this does not change the sampled values.
+        the normalised grid stays finite; this does not change the sampled values. A NaN
+        sample point gives NaN in every channel and passes no gradient.
     """
     if padding_mode not in PADDING_MODES:
         raise ValueError(f"padding_mode must be one of {PADDING_MODES}, got {padding_mode!r}")
     gx, gy = _pixel_grid(flow)
+    # grid_sample can crash on NaN grids (border mode backward): sample NaN points at the
+    # origin and mark them NaN afterwards, so NaN propagates as a value with no gradient.
+    # An infinitely far point is outside the image (0 with zeros padding; border clamps it).
+    not_a_point = torch.isnan(gx) | torch.isnan(gy)
+    far = (torch.isinf(gx) | torch.isinf(gy)) & (padding_mode == "zeros")
+    gx = torch.where(not_a_point | far, 0.0, gx)
+    gy = torch.where(not_a_point | far, 0.0, gy)
     height, width = x.shape[-2:]
     pad_w, pad_h = int(width == 1), int(height == 1)
     if pad_w or pad_h:
@@ -77,7 +85,9 @@ def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zero
     grid = torch.stack(
         (2.0 * gx / (width + pad_w - 1) - 1.0, 2.0 * gy / (height + pad_h - 1) - 1.0), dim=-1
     )
-    return F.grid_sample(x, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
+    out = F.grid_sample(x, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
+    out = torch.where(far.unsqueeze(1), 0.0, out)
+    return torch.where(not_a_point.unsqueeze(1), torch.nan, out)
 
 
 def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:

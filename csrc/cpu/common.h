@@ -1,0 +1,54 @@
+// Argument checks and small helpers shared by the CPU kernels.
+//
+// Checks raise through TORCH_CHECK_VALUE / TORCH_CHECK_TYPE so that Python sees ValueError /
+// TypeError naming the argument, never an abort.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <c10/util/Exception.h>
+
+#include <algorithm>
+#include <cstdint>
+
+namespace flowdepth_ops {
+
+// Checks a (B, C, H, W) float32/float64 CPU tensor.
+inline void check_nchw(const at::Tensor& t, const char* name) {
+  TORCH_CHECK_VALUE(t.defined(), name, " must be a tensor, got an undefined tensor");
+  TORCH_CHECK_VALUE(t.dim() == 4, name, " must be a 4-D (B, C, H, W) tensor, got shape ",
+                    t.sizes());
+  TORCH_CHECK_VALUE(t.device().is_cpu(), name, " must be on the CPU for the C++ backend, got ",
+                    t.device());
+  TORCH_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, name,
+                   " must be float32 or float64 on the C++ backend, got ", t.scalar_type());
+}
+
+inline void check_same_dtype(const at::Tensor& a, const char* a_name, const at::Tensor& b,
+                             const char* b_name) {
+  TORCH_CHECK_TYPE(a.scalar_type() == b.scalar_type(), b_name, " must have the dtype of ", a_name,
+                   " (", a.scalar_type(), "), got ", b.scalar_type());
+}
+
+// Checks that `b` has exactly the shape of `a`.
+inline void check_same_shape(const at::Tensor& a, const char* a_name, const at::Tensor& b,
+                             const char* b_name) {
+  TORCH_CHECK_VALUE(a.sizes() == b.sizes(), b_name, " must have the shape of ", a_name, " ",
+                    a.sizes(), ", got ", b.sizes());
+}
+
+// Checks batch and spatial sizes of `b` against `a` (channel counts may differ).
+inline void check_same_batch_and_space(const at::Tensor& a, const char* a_name,
+                                       const at::Tensor& b, const char* b_name) {
+  TORCH_CHECK_VALUE(a.size(0) == b.size(0) && a.size(2) == b.size(2) && a.size(3) == b.size(3),
+                    b_name, " must match the batch and spatial size of ", a_name, " (B, *, H, W) = ",
+                    a.sizes(), ", got ", b.sizes());
+}
+
+// Grain size for at::parallel_for over rows: aim at ~32k multiply-adds per task so small
+// images are not split into tasks that cost more to schedule than to run.
+inline int64_t row_grain(int64_t work_per_row) {
+  return std::max<int64_t>(1, 32768 / std::max<int64_t>(1, work_per_row));
+}
+
+}  // namespace flowdepth_ops

@@ -1,0 +1,103 @@
+"""``dual_head_product`` (Psi = M (x) Phi) and the fused ``dual_head_correlation``."""
+
+from __future__ import annotations
+
+import torch
+
+from . import _checks, _dispatch, _extension
+from .correlation import _correlation_cpp, check_correlation_args
+
+
+def check_dual_head_args(features: torch.Tensor, masks: torch.Tensor, names=("features", "masks")):
+    features_name, masks_name = names
+    _checks.check_tensor(features, features_name)
+    _checks.check_tensor(masks, masks_name, layout="(B, K, H, W)")
+    _checks.check_like(masks, masks_name, features, features_name)
+    _checks.check_batch_and_space(masks, masks_name, features, features_name)
+
+
+def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """Masked dual-head product Ψ = M ⊗ Φ (paper Eq. 2), head-major channels.
+
+    Args:
+        features: (B, C, H, W) float features Φ.
+        masks: (B, K, H, W) head masks M (K = 2: rigid / non-rigid); same dtype and device.
+
+    Returns:
+        (B, K*C, H, W) with ``out[:, k*C + c] = masks[:, k] * features[:, c]``.
+        Differentiable in both inputs.
+
+    Example:
+        >>> import torch, flowdepth_ops
+        >>> f, m = torch.full((1, 3, 2, 2), 2.0), torch.stack([torch.ones(1, 2, 2), torch.zeros(1, 2, 2)], 1)
+        >>> flowdepth_ops.dual_head_product(f, m)[0, :, 0, 0].tolist()
+        [2.0, 2.0, 2.0, 0.0, 0.0, 0.0]
+    """
+    check_dual_head_args(features, masks)
+    impl = _dispatch.select("dual_head_product", features, masks)
+    return impl(features, masks)
+
+
+def dual_head_correlation(
+    f1: torch.Tensor,
+    m1: torch.Tensor,
+    f2: torch.Tensor,
+    m2: torch.Tensor,
+    max_displacement: int = 4,
+    dilation_patch: int = 1,
+) -> torch.Tensor:
+    """``correlation(dual_head_product(f1, m1), dual_head_product(f2, m2))`` without the K*C channels.
+
+    Uses the exact identity ``correlation(m1, m2) * correlation(f1, f2)`` (each normalised by
+    its own channel count) on the C++ backend, so no (B, K*C, H, W) tensor is allocated.
+
+    Args:
+        f1, f2: (B, C, H, W) float features; m1, m2: (B, K, H, W) masks; one dtype and device.
+        max_displacement, dilation_patch: as in :func:`flowdepth_ops.correlation`.
+
+    Returns:
+        (B, D*D, H, W), D = 2*max_displacement + 1.
+    """
+    check_dual_head_args(f1, m1, ("f1", "m1"))
+    check_dual_head_args(f2, m2, ("f2", "m2"))
+    check_correlation_args(f1, f2, max_displacement, dilation_patch)
+    _checks.check_same_shape(m2, "m2", m1, "m1")
+    impl = _dispatch.select("dual_head_correlation", f1, m1, f2, m2)
+    return impl(f1, m1, f2, m2, max_displacement, dilation_patch)
+
+
+def _dual_head_product_cpp(features: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    return torch.ops.flowdepth_ops.dual_head_product_forward(features, masks)
+
+
+def _dual_head_correlation_cpp(f1, m1, f2, m2, max_displacement=4, dilation_patch=1):
+    mask_cost = _correlation_cpp(m1, m2, max_displacement, dilation_patch)
+    return mask_cost * _correlation_cpp(f1, f2, max_displacement, dilation_patch)
+
+
+def _register_cpp_op() -> None:
+    @torch.library.register_fake("flowdepth_ops::dual_head_product_forward")
+    def _(features, masks):
+        batch, channels, height, width = features.shape
+        return features.new_empty((batch, masks.shape[1] * channels, height, width))
+
+    @torch.library.register_fake("flowdepth_ops::dual_head_product_backward")
+    def _(grad_output, features, masks):
+        return features.new_empty(features.shape), masks.new_empty(masks.shape)
+
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(*inputs)
+
+    def backward(ctx, grad_output):
+        features, masks = ctx.saved_tensors
+        return torch.ops.flowdepth_ops.dual_head_product_backward(grad_output, features, masks)
+
+    torch.library.register_autograd(
+        "flowdepth_ops::dual_head_product_forward", backward, setup_context=setup_context
+    )
+    _dispatch.CPP.register("dual_head_product", _dual_head_product_cpp)
+    _dispatch.CPP.register("dual_head_correlation", _dual_head_correlation_cpp)
+
+
+if _extension.LOADED:
+    _register_cpp_op()

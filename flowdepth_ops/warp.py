@@ -1,0 +1,146 @@
+"""``backward_warp`` and ``backward_warp_mask``: bilinear warping by a flow field."""
+
+from __future__ import annotations
+
+import torch
+
+from . import _checks, _dispatch, _extension
+from .correlation import _correlation_cpp, check_correlation_args
+
+PADDING_MODES = ("zeros", "border")
+
+
+def check_flow(flow: torch.Tensor) -> None:
+    _checks.check_tensor(flow, "flow", layout="(B, 2, H, W)")
+    if flow.shape[1] != 2:
+        raise ValueError(f"flow must have 2 channels (u, v), got shape {tuple(flow.shape)}")
+
+
+def check_warp_args(x: torch.Tensor, flow: torch.Tensor, padding_mode: str) -> None:
+    _checks.check_tensor(x, "x")
+    check_flow(flow)
+    _checks.check_like(flow, "flow", x, "x")
+    _checks.check_batch_and_space(flow, "flow", x, "x")
+    if not isinstance(padding_mode, str):
+        raise TypeError(f"padding_mode must be a str, got {type(padding_mode).__name__}")
+    if padding_mode not in PADDING_MODES:
+        raise ValueError(f"padding_mode must be one of {PADDING_MODES}, got {padding_mode!r}")
+
+
+def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zeros") -> torch.Tensor:
+    """Bilinear backward warp: ``out[b, c, y, x] = x[b, c](x + u, y + v)``.
+
+    Pixel centres sit at integer coordinates, so the values equal
+    ``grid_sample(x, grid, mode="bilinear", align_corners=True)`` with the grid built from
+    ``flow``. A NaN sample point gives a NaN output pixel (no gradient flows through it).
+    Differentiable in ``x`` and ``flow``.
+
+    Args:
+        x: (B, C, H, W) float image or features to sample.
+        flow: (B, 2, H, W) displacement in pixels, channel 0 = u (along W), 1 = v (along H);
+            same dtype and device as ``x``.
+        padding_mode: ``"zeros"`` (outside pixels are 0) or ``"border"`` (clamped into the image).
+
+    Returns:
+        (B, C, H, W), dtype of ``x``.
+
+    Example:
+        >>> import torch, flowdepth_ops
+        >>> x = torch.arange(6.0).view(1, 1, 2, 3)
+        >>> flow = torch.zeros(1, 2, 2, 3); flow[:, 0] = 1.0  # sample one pixel to the right
+        >>> flowdepth_ops.backward_warp(x, flow)[0, 0].tolist()
+        [[1.0, 2.0, 0.0], [4.0, 5.0, 0.0]]
+    """
+    check_warp_args(x, flow, padding_mode)
+    impl = _dispatch.select("backward_warp", x, flow)
+    return impl(x, flow, padding_mode)
+
+
+def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:
+    """Validity of each backward-warp sample (what PWC-Net multiplies warped features by).
+
+    Args:
+        flow: (B, 2, H, W) float displacement in pixels.
+
+    Returns:
+        (B, 1, H, W) of flow's dtype, not differentiable: 1 where ``0 <= x + u <= W - 1`` and
+        ``0 <= y + v <= H - 1``, else 0 (also 0 for a NaN sample point).
+    """
+    check_flow(flow)
+    impl = _dispatch.select("backward_warp_mask", flow)
+    return impl(flow)
+
+
+def warp_correlation(
+    f1: torch.Tensor,
+    f2: torch.Tensor,
+    flow: torch.Tensor,
+    max_displacement: int = 4,
+    dilation_patch: int = 1,
+) -> torch.Tensor:
+    """``correlation(f1, backward_warp(f2, flow))`` (zeros padding): PWC-Net's warped cost volume.
+
+    Composed from the two ops for now (the warped f2 is materialised).
+
+    Args:
+        f1, f2: (B, C, H, W) float features; flow: (B, 2, H, W) in pixels; one dtype and device.
+        max_displacement, dilation_patch: as in :func:`flowdepth_ops.correlation`.
+
+    Returns:
+        (B, D*D, H, W), D = 2*max_displacement + 1.
+    """
+    check_correlation_args(f1, f2, max_displacement, dilation_patch)
+    check_warp_args(f2, flow, "zeros")
+    impl = _dispatch.select("warp_correlation", f1, f2, flow)
+    return impl(f1, f2, flow, max_displacement, dilation_patch)
+
+
+def _warp_correlation_cpp(f1, f2, flow, max_displacement=4, dilation_patch=1):
+    return _correlation_cpp(f1, _backward_warp_cpp(f2, flow), max_displacement, dilation_patch)
+
+
+def _backward_warp_cpp(
+    x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zeros"
+) -> torch.Tensor:
+    return torch.ops.flowdepth_ops.backward_warp_forward(x, flow, padding_mode)
+
+
+def _backward_warp_mask_cpp(flow: torch.Tensor) -> torch.Tensor:
+    return torch.ops.flowdepth_ops.backward_warp_mask(flow.detach())
+
+
+def _register_cpp_op() -> None:
+    @torch.library.register_fake("flowdepth_ops::backward_warp_forward")
+    def _(x, flow, padding_mode):
+        return x.new_empty(x.shape)
+
+    @torch.library.register_fake("flowdepth_ops::backward_warp_backward")
+    def _(grad_output, x, flow, padding_mode):
+        return x.new_empty(x.shape), flow.new_empty(flow.shape)
+
+    @torch.library.register_fake("flowdepth_ops::backward_warp_mask")
+    def _(flow):
+        return flow.new_empty((flow.shape[0], 1, flow.shape[2], flow.shape[3]))
+
+    def setup_context(ctx, inputs, output):
+        x, flow, padding_mode = inputs
+        ctx.save_for_backward(x, flow)
+        ctx.padding_mode = padding_mode
+
+    def backward(ctx, grad_output):
+        x, flow = ctx.saved_tensors
+        grad_x, grad_flow = torch.ops.flowdepth_ops.backward_warp_backward(
+            grad_output, x, flow, ctx.padding_mode
+        )
+        return grad_x, grad_flow, None
+
+    torch.library.register_autograd(
+        "flowdepth_ops::backward_warp_forward", backward, setup_context=setup_context
+    )
+    _dispatch.CPP.register("backward_warp", _backward_warp_cpp)
+    _dispatch.CPP.register("backward_warp_mask", _backward_warp_mask_cpp)
+    _dispatch.CPP.register("warp_correlation", _warp_correlation_cpp)
+
+
+if _extension.LOADED:
+    _register_cpp_op()

@@ -1,0 +1,48 @@
+"""Builds the C++/OpenMP extension ``flowdepth_ops._C``; all metadata is in pyproject.toml.
+
+Install with ``pip install -e . --no-build-isolation`` after torch is installed: build
+isolation would download a separate (multi-GB) torch to compile against.
+
+Environment switches:
+    FLOWDEPTH_OPS_DEBUG=1   -O0 -g and assertions instead of -O3.
+    FLOWDEPTH_OPS_NATIVE=1  add -march=native (faster on the build machine, not portable).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from setuptools import setup
+from torch.utils.cpp_extension import BuildExtension, CppExtension
+
+ROOT = Path(__file__).resolve().parent
+
+
+def _flag(name: str) -> bool:
+    return os.environ.get(name, "0") not in ("", "0", "false", "False")
+
+
+def _extension() -> CppExtension:
+    debug = _flag("FLOWDEPTH_OPS_DEBUG")
+    compile_args = ["-fopenmp", "-std=c++17"]
+    compile_args += ["-O0", "-g", "-UNDEBUG"] if debug else ["-O3", "-DNDEBUG"]
+    if _flag("FLOWDEPTH_OPS_NATIVE"):
+        compile_args.append("-march=native")
+    # -fopenmp at link time too: without it at::parallel_for runs on one thread.
+    link_args = ["-fopenmp"] + (["-g"] if debug else [])
+    sources = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "csrc").rglob("*.cpp"))
+    return CppExtension(
+        name="flowdepth_ops._C",
+        sources=sources,
+        include_dirs=[str(ROOT / "csrc")],
+        extra_compile_args={"cxx": compile_args},
+        extra_link_args=link_args,
+        py_limited_api=False,
+    )
+
+
+setup(
+    ext_modules=[_extension()],
+    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+)
