@@ -299,6 +299,29 @@ def test_compile_fullgraph_forward_and_backward(backend):
         torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-4)
 
 
+def test_public_api_runs_triton_when_forced(backend, monkeypatch):
+    """``FLOWDEPTH_OPS_BACKEND=triton`` routes the public ops to these kernels."""
+    import flowdepth_ops
+    from flowdepth_ops import _dispatch
+
+    monkeypatch.setenv("FLOWDEPTH_OPS_BACKEND", "triton")
+    torch.manual_seed(15)
+    f1, f2, flow = _randn(1, 3, 4, 5), _randn(1, 3, 4, 5), _randn(1, 2, 4, 5)
+    masks = torch.rand(1, 2, 4, 5, device=DEVICE, requires_grad=True)
+    assert _dispatch.select("correlation", f1, f2) is backend.correlation
+    assert _dispatch.select("backward_warp", f1, flow) is backend.backward_warp
+    _check(flowdepth_ops.correlation, reference.correlation, (f1, f2, 2, 1))
+    _check(flowdepth_ops.backward_warp, reference.backward_warp, (f1, flow))
+    _check(flowdepth_ops.dual_head_product, reference.dual_head_product, (f1, masks))
+    _check(
+        flowdepth_ops.dual_head_correlation,
+        reference.dual_head_correlation,
+        (f1, masks, f2, masks, 1, 1),
+    )
+    mask = flowdepth_ops.backward_warp_mask(flow)
+    torch.testing.assert_close(mask, reference.backward_warp_mask(flow), atol=0, rtol=0)
+
+
 def test_import_does_not_import_triton():
     code = (
         "import sys, flowdepth_ops, flowdepth_ops.triton; "
@@ -306,6 +329,16 @@ def test_import_does_not_import_triton():
     )
     environment = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     subprocess.run([sys.executable, "-c", code], check=True, env=environment)
+
+
+def test_is_available_reports_unimportable_triton():
+    code = (
+        "import sys; sys.modules['triton'] = None; import flowdepth_ops.triton as backend; "
+        "ok, why = backend.is_available(); assert not ok and 'not importable' in why, why"
+    )
+    subprocess.run(
+        [sys.executable, "-c", code], check=True, env={**os.environ, "TRITON_INTERPRET": "1"}
+    )
 
 
 @pytest.mark.skipif(CUDA, reason="on a GPU the script runs for real (benchmarks/gpu_check.py)")
