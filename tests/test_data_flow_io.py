@@ -40,6 +40,11 @@ def test_kitti_flow_round_trip_within_quantisation(tmp_path):
     assert decoded.dtype == np.float32 and decoded_valid.dtype == bool
     np.testing.assert_array_equal(decoded_valid, valid)
     assert np.abs(decoded - flow)[valid].max() <= 0.5 / 64 + 1e-6
+    exact = np.array([[[0.5 / 64 * 0.99 + 3.0, -100.0 + 1 / 64]]])  # float64 in, no float32 drift
+    write_kitti_flow(tmp_path / "g.png", exact)
+    np.testing.assert_array_equal(
+        read_kitti_flow(tmp_path / "g.png")[0], [[[3.0, -100.0 + 1 / 64]]]
+    )
     assert np.all(decoded[~valid] == 0)
 
 

@@ -26,11 +26,11 @@ KITTI_FLOW_SCALE = 64.0
 KITTI_DEPTH_SCALE = 256.0
 
 
-def _check_flow(flow: np.ndarray) -> np.ndarray:
+def _check_flow(flow: np.ndarray, dtype=np.float32) -> np.ndarray:
     flow = np.asarray(flow)
     if flow.ndim != 3 or flow.shape[2] != 2 or flow.shape[0] == 0 or flow.shape[1] == 0:
         raise ValueError(f"flow must be (H, W, 2) with H, W > 0, got shape {flow.shape}")
-    return flow.astype(np.float32, copy=False)
+    return flow.astype(dtype, copy=False)
 
 
 # ----------------------------------------------------------------------------- .flo
@@ -110,7 +110,7 @@ def encode_kitti_flow(flow: np.ndarray, valid: np.ndarray | None = None) -> np.n
     Values are rounded to the nearest 1/64 px and clipped to the encodable ±512 px;
     non-finite flow is written as invalid.
     """
-    flow = _check_flow(flow)
+    flow = _check_flow(flow, np.float64)
     finite = np.all(np.isfinite(flow), axis=2)
     if valid is None:
         valid = np.ones(flow.shape[:2], bool)
@@ -118,7 +118,9 @@ def encode_kitti_flow(flow: np.ndarray, valid: np.ndarray | None = None) -> np.n
     if valid.shape != flow.shape[:2]:
         raise ValueError(f"valid must be {flow.shape[:2]}, got {valid.shape}")
     valid = valid & finite
-    coded = np.where(finite[..., None], flow, 0.0) * KITTI_FLOW_SCALE + KITTI_FLOW_OFFSET
+    # float64: near 2**15 a float32 has only 1/256 resolution, too coarse for exact rounding
+    coded = np.where(finite[..., None], flow, 0.0) * KITTI_FLOW_SCALE
+    coded = coded + KITTI_FLOW_OFFSET
     coded = np.clip(np.rint(coded), 0, 65535).astype(np.uint16)
     return np.concatenate([coded, valid[..., None].astype(np.uint16)], axis=2)
 

@@ -92,8 +92,13 @@ def _slab(o_local: np.ndarray, d_local: np.ndarray, half: np.ndarray):
     return np.where(hit, t_enter, np.inf), axis
 
 
-def cast_rays(sequence: Sequence, frame: int, camera: Camera, pixels: np.ndarray) -> Hits:
-    """Cast one ray per pixel position (N, 2) from ``camera`` into the scene at ``frame``."""
+def cast_rays(
+    sequence: Sequence, frame: int, camera: Camera, pixels: np.ndarray, max_depth: float = np.inf
+) -> Hits:
+    """Cast one ray per pixel position (N, 2) from ``camera`` into the scene at ``frame``.
+
+    Hits deeper than ``max_depth`` (the far end of the world) count as sky.
+    """
     n = len(pixels)
     directions = camera.ray_directions(pixels)
     origin = camera.center
@@ -135,4 +140,7 @@ def cast_rays(sequence: Sequence, frame: int, camera: Camera, pixels: np.ndarray
         cosine[rays] = (
             np.abs(np.choose(axis, (d_hit[:, 0], d_hit[:, 1], d_hit[:, 2]))) / lengths[rays]
         )
+    beyond = depth > max_depth
+    depth[beyond], primitive[beyond], face_axis[beyond] = np.inf, SKY, -1
+    local[beyond], cosine[beyond] = np.nan, 1.0
     return Hits(depth, primitive, face_axis, local, cosine)

@@ -1,7 +1,7 @@
 """Render frames and exact per-pair ground truth of one sequence.
 
-Depth is the z-depth of the first surface along each pixel-centre ray (sky: the config's
-fixed ``sky_depth``). Flow t -> t+1 moves each pixel's surface point with its object (the
+Depth is the z-depth of the first surface along each pixel-centre ray; the world ends at
+the config's ``sky_depth``: anything deeper is sky, and sky pixels get that depth. Flow t -> t+1 moves each pixel's surface point with its object (the
 world for static things, the box's own motion for moving ones) and projects it into
 camera t+1. Sky lies at infinity, so its flow is the rotation-only flow. A point is
 non-occluded when it lands inside image t+1 and the ray of camera t+1 through its
@@ -59,13 +59,13 @@ def render_frame(sequence: Sequence, frame: int, config: SyntheticConfig) -> Fra
     H, W = config.height, config.width
     camera = sequence.cameras[frame]
     centres = pixel_grid(H, W)
-    hits = cast_rays(sequence, frame, camera, centres)
+    hits = cast_rays(sequence, frame, camera, centres, config.sky_depth)
     s = config.supersample
     if s == 1:
         colour = shade(sequence, hits, camera.ray_directions(centres), pixel_angle(config))
     else:
         samples = subpixel_grid(H, W, s)
-        sample_hits = cast_rays(sequence, frame, camera, samples)
+        sample_hits = cast_rays(sequence, frame, camera, samples, config.sky_depth)
         sample_colour = shade(
             sequence, sample_hits, camera.ray_directions(samples), pixel_angle(config) / s
         )
@@ -115,7 +115,7 @@ def pair_truth(
 
     inside = in_front & np.all((landing >= 0) & (landing <= [W - 1, H - 1]), axis=1)
     check = np.flatnonzero(inside)
-    seen = cast_rays(sequence, frame + 1, target, landing[check])
+    seen = cast_rays(sequence, frame + 1, target, landing[check], config.sky_depth)
     expected_depth = points[check, 2]
     same = seen.primitive == hits.primitive[check]
     close = np.abs(seen.depth - expected_depth) <= _DEPTH_TOLERANCE * np.maximum(
