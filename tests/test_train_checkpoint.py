@@ -13,6 +13,7 @@ from flowdepth.train.checkpoint import (
     CheckpointError,
     capture_rng_state,
     content_digest,
+    copy_checkpoint,
     load_checkpoint,
     restore_rng_state,
     save_checkpoint,
@@ -156,3 +157,13 @@ def test_resumable_sampler_skips_exactly_the_consumed_prefix():
     assert list(sampler) != full[1] and len(sampler) == 11  # another epoch, another order
     with pytest.raises(ValueError, match="start_index"):
         sampler.set_position(0, 12)
+
+
+def test_copy_checkpoint_survives_later_saves_to_either_name(tmp_path):
+    stage = save_checkpoint(tmp_path / "stage1.pt", {"variant": "VI", "x": torch.zeros(2)})
+    last = copy_checkpoint(stage, tmp_path / "last.pt")
+    assert torch.equal(load_checkpoint(last)["x"], torch.zeros(2))
+    save_checkpoint(last, {"variant": "VI", "x": torch.ones(2)})
+    assert torch.equal(load_checkpoint(stage)["x"], torch.zeros(2))
+    assert torch.equal(load_checkpoint(last)["x"], torch.ones(2))
+    assert sorted(os.listdir(tmp_path)) == ["last.pt", "stage1.pt"]

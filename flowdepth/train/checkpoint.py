@@ -19,6 +19,7 @@ import hashlib
 import os
 import pickle
 import random
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -82,6 +83,30 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
         Path(temp_name).unlink(missing_ok=True)
         raise
     return path
+
+
+def copy_checkpoint(source: str | Path, destination: str | Path) -> Path:
+    """Atomically make ``destination`` a copy of checkpoint ``source``.
+
+    A hard link when the file system allows it (no bytes copied; a later atomic save to
+    either name replaces that name only), else a byte copy through a temp file.
+    """
+    source, destination = Path(source), Path(destination)
+    temp = destination.with_name(f".{destination.name}.{os.getpid()}.link")
+    temp.unlink(missing_ok=True)
+    try:
+        try:
+            os.link(source, temp)
+        except OSError:
+            with temp.open("wb") as stream, source.open("rb") as original:
+                shutil.copyfileobj(original, stream, 16 << 20)
+                stream.flush()
+                os.fsync(stream.fileno())
+        os.replace(temp, destination)
+    except BaseException:
+        temp.unlink(missing_ok=True)
+        raise
+    return destination
 
 
 def load_checkpoint(path: str | Path, *, expected_variant: str | None = None) -> dict[str, Any]:

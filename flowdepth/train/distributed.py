@@ -108,6 +108,18 @@ def broadcast_object(obj: object, context: DistributedContext) -> object:
     return holder[0]
 
 
+def broadcast_buffers(module: torch.nn.Module, context: DistributedContext) -> None:
+    """Copy rank 0's buffers (BatchNorm running stats) to every rank (a collective).
+
+    DDP broadcasts buffers at the start of each forward, so after the last step every rank
+    holds the statistics of its own last batch; this makes them identical again.
+    """
+    if not context.distributed:
+        return
+    for buffer in module.buffers():
+        dist.broadcast(buffer, src=0)
+
+
 def barrier(context: DistributedContext) -> None:
     if context.distributed:
         dist.barrier()

@@ -1,0 +1,134 @@
+"""The training objective: one batch -> network + pose -> weighted depth and flow losses.
+
+Wrapping network, pose net and losses in one ``nn.Module`` lets DistributedDataParallel see
+a single forward per step (its gradient hooks then cover the pose net too).
+
+Frames follow monodepth2: the networks see the colour-jittered ``color_aug`` frames, the
+losses compare the un-jittered ``color`` frames. Poses: for a source frame before t the pose
+net reads ``(I_s, I_t)`` and the transform is inverted; for a later frame it reads
+``(I_t, I_s)`` as is, giving ``T_t->s`` in both cases.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from flowdepth.losses import depth_loss, supervised_flow_loss, unsupervised_flow_loss
+from flowdepth.models.pose import transformation_from_parameters
+
+from .config import LossConfig
+
+
+class TrainingObjective(nn.Module):
+    """``forward(batch) -> (loss, terms)`` for one training step.
+
+    Args:
+        model: the depth + flow network (``FlowDepthNet`` or the variant-I baseline).
+        pose_net: ``PoseNet``; ``pose_net(I_a, I_b) -> (axisangle, translation)``.
+        losses: loss weights and switches.
+        frame_offsets: the dataset's frame order, e.g. ``(0, -1, 1)``.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        pose_net: nn.Module,
+        losses: LossConfig,
+        frame_offsets: Sequence[int],
+    ) -> None:
+        super().__init__()
+        self.model = model
+        self.pose_net = pose_net
+        self.losses = losses
+        self.frame_offsets = tuple(frame_offsets)
+
+    def _frame(self, frames: torch.Tensor, offset: int) -> torch.Tensor:
+        return frames[:, self.frame_offsets.index(offset)]
+
+    def _poses(self, frames_aug: torch.Tensor) -> list[torch.Tensor]:
+        image_t = self._frame(frames_aug, 0)
+        poses = []
+        for offset in self.frame_offsets:
+            if offset == 0:
+                continue
+            source = self._frame(frames_aug, offset)
+            if offset < 0:
+                axisangle, translation = self.pose_net(source, image_t)
+            else:
+                axisangle, translation = self.pose_net(image_t, source)
+            poses.append(
+                transformation_from_parameters(
+                    axisangle[:, 0], translation[:, 0], invert=offset < 0
+                )
+            )
+        return poses
+
+    def forward(
+        self,
+        batch: dict[str, torch.Tensor],
+        *,
+        flow_loss: bool,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Total loss and its detached terms.
+
+        Args:
+            batch: ``"color"`` and ``"color_aug"`` (B, T, 3, H, W) in [0, 1] ordered as
+                ``frame_offsets``; ``"K"``, ``"inv_K"`` (B, 4, 4) in pixels of (H, W);
+                optionally ``"flow_gt"`` (B, 2, H, W) and ``"flow_valid"`` (B, 1, H, W).
+            flow_loss: add the flow loss (stages ``flow`` and ``f2d``).
+            generator: RNG of the depth loss's tie-break noise.
+
+        Returns:
+            ``(loss, terms)``: scalar loss; ``terms`` maps ``"loss"``, ``"depth"``,
+            ``"depth/<term>"`` and (with ``flow_loss``) ``"flow"``, ``"flow/<term>"`` to
+            detached scalars.
+        """
+        color, color_aug = batch["color"], batch["color_aug"]
+        image_t, image_t1 = self._frame(color_aug, 0), self._frame(color_aug, 1)
+        output = self.model(image_t, image_t1, backward=flow_loss)
+
+        sources = [self._frame(color, o) for o in self.frame_offsets if o != 0]
+        depth, depth_terms = depth_loss(
+            self._frame(color, 0),
+            sources,
+            output.disp_t,
+            batch["K"],
+            batch["inv_K"],
+            self._poses(color_aug),
+            smoothness_weight=self.losses.depth_smoothness,
+            automask=self.losses.automask,
+            generator=generator,
+        )
+        loss = self.losses.depth_weight * depth
+        terms = {"depth": depth.detach(), **{f"depth/{k}": v for k, v in depth_terms.items()}}
+        if flow_loss:
+            flow, flow_terms = self._flow_loss(batch, output)
+            loss = loss + self.losses.flow_weight * flow
+            terms["flow"] = flow.detach()
+            terms.update({f"flow/{k}": v for k, v in flow_terms.items()})
+        terms["loss"] = loss.detach()
+        return loss, terms
+
+    def _flow_loss(self, batch: dict[str, torch.Tensor], output) -> tuple[torch.Tensor, dict]:
+        mode = self.losses.flow_supervision
+        has_gt = "flow_gt" in batch
+        if mode == "supervised" and not has_gt:
+            raise ValueError(
+                "loss.flow_supervision='supervised' needs batches with 'flow_gt'; this "
+                "dataset has none (use 'unsupervised' or 'auto')"
+            )
+        if mode == "supervised" or (mode == "auto" and has_gt):
+            return supervised_flow_loss(output.flow, batch["flow_gt"], batch.get("flow_valid"))
+        color = batch["color"]
+        return unsupervised_flow_loss(
+            self._frame(color, 0),
+            self._frame(color, 1),
+            output.flow,
+            output.flow_backward,
+            smooth_weight=self.losses.flow_smoothness,
+            census=self.losses.flow_census,
+        )

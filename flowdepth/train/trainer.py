@@ -1,0 +1,428 @@
+"""The staged trainer: data order, optimiser steps, EMA, logging, checkpoints, resume, DDP.
+
+Data order is a pure function of ``(seed, stage, epoch)`` (:class:`ResumableSampler`), and a
+checkpoint records the position inside the epoch plus every RNG state (torch, numpy, python,
+the loss's tie-break generator, per rank), so a resumed run takes exactly the steps an
+uninterrupted run would have taken: the next loss is bitwise equal on the same machine and
+thread count.
+
+Under torchrun every rank runs this same code; only rank 0 writes files. Gradients are
+averaged by DDP, so all ranks apply identical Adam steps and the EMA teacher, updated from
+identical students, stays identical too.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from .checkpoint import (
+    capture_rng_state,
+    copy_checkpoint,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from .config import StageConfig, TrainConfig
+from .data import SeededSamples, build_train_dataset
+from .distributed import (
+    DistributedContext,
+    ResumableSampler,
+    any_rank_true,
+    broadcast_buffers,
+    gather_objects,
+    init_distributed,
+)
+from .metrics import MetricsLog, MetricWindow
+from .objective import TrainingObjective
+from .stages import StagePlan, build_optimizer, plan_stage, select_trainable
+
+# Spreads the sampler seeds of different stages apart (stage k, epoch e -> k * this + e).
+_STAGE_EPOCH_STRIDE = 100_003
+_PROGRESS_TERMS = ("loss", "depth", "flow")
+
+
+class NonFiniteLossError(FloatingPointError, ValueError):
+    """A loss term (or the gradient) became NaN/Inf; the message names step and term."""
+
+
+@dataclass
+class TrainState:
+    """Position in the schedule after ``global_step`` completed optimiser steps."""
+
+    stage_index: int = 0
+    stage_step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    global_step: int = 0
+    ema_updates: int = 0
+
+
+@dataclass
+class TrainResult:
+    """What :meth:`Trainer.fit` returns (on every rank; files exist only on rank 0).
+
+    ``losses``: total loss of each step this call ran (this rank's batch).
+    ``final_terms``: every term of the last step. ``checkpoint``: the last file written.
+    ``completed``: all stages finished (False when ``stop_after_steps`` cut the run short).
+    """
+
+    run_dir: Path
+    global_step: int
+    stage_index: int
+    completed: bool
+    checkpoint: Path | None
+    losses: list[float] = field(default_factory=list)
+    final_terms: dict[str, float] = field(default_factory=dict)
+
+
+def build_networks(config: TrainConfig) -> tuple[nn.Module, nn.Module]:
+    """The depth + flow network of ``config.variant`` and a fresh pose network."""
+    from flowdepth.models import FlowDepthNet, ModelConfig, PoseNet
+
+    model_config = ModelConfig.variant(config.variant, ema_decay=config.ema_decay)
+    return FlowDepthNet(model_config), PoseNet()
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def resolve_resume_path(path: str | Path) -> Path:
+    """A checkpoint file, or a run folder (its ``checkpoints/last.pt``)."""
+    path = Path(path)
+    if path.is_dir():
+        for candidate in (path / "checkpoints" / "last.pt", path / "last.pt"):
+            if candidate.is_file():
+                return candidate
+    return path
+
+
+class Trainer:
+    """Runs ``config.stages`` in order on ``dataset`` (default: the one ``config.data`` names).
+
+    Args:
+        config: the run's configuration.
+        dataset: a map-style dataset of training samples (``KittiRawDataset`` items);
+            built from ``config.data`` when None.
+    """
+
+    def __init__(self, config: TrainConfig, *, dataset: Dataset | None = None) -> None:
+        self.config = config
+        self.context: DistributedContext = init_distributed(config.device)
+        self.device = self.context.device
+        if config.threads is not None:
+            torch.set_num_threads(config.threads)
+        seed_everything(config.seed)  # identical initial weights on every rank
+        self.model, self.pose_net = build_networks(config)
+        self.model.to(self.device)
+        self.pose_net.to(self.device)
+        self.objective = TrainingObjective(
+            self.model, self.pose_net, config.loss, config.data.frame_offsets
+        )
+        seed_everything(config.seed + 1_000_003 * self.context.rank)  # per-rank augmentation
+        self.loss_generator = torch.Generator(device=self.device)
+        self.loss_generator.manual_seed(config.seed + self.context.rank)
+
+        if dataset is None:
+            dataset = build_train_dataset(config.data, self.context)
+        self.dataset = SeededSamples(dataset, config.seed)
+        self.sampler = ResumableSampler(
+            self.dataset,
+            num_replicas=self.context.world_size,
+            rank=self.context.rank,
+            seed=config.seed,
+        )
+        self.steps_per_epoch = self.sampler.num_samples // config.batch_size
+        if self.steps_per_epoch == 0:
+            raise ValueError(
+                f"the training set has {len(self.dataset)} samples: fewer than batch_size "
+                f"({config.batch_size}) x processes ({self.context.world_size})"
+            )
+
+        self.run_dir = Path(config.output_dir)
+        self.checkpoint_dir = self.run_dir / "checkpoints"
+        self.metrics = MetricsLog(self.run_dir / "metrics.jsonl")
+        self.state = TrainState()
+        self.last_checkpoint: Path | None = None
+        self._optimizer_state: dict[str, Any] | None = None
+        if config.resume:
+            self._resume(resolve_resume_path(config.resume))
+
+    # --- schedule ---------------------------------------------------------------------
+
+    def stage_length(self, stage: StageConfig) -> int:
+        """Optimiser steps of a stage: its epochs, capped by ``max_steps``."""
+        steps = stage.epochs * self.steps_per_epoch
+        return steps if stage.max_steps is None else min(steps, stage.max_steps)
+
+    def fit(self, stop_after_steps: int | None = None) -> TrainResult:
+        """Train the remaining stages (all of them, or from the resumed position).
+
+        Args:
+            stop_after_steps: stop (and checkpoint) after this many steps of this call,
+                as an interruption would; None runs to the end of the schedule.
+        """
+        if self.context.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            self.config.save(self.run_dir / "config.json")
+            self.metrics.truncate_after(self.state.global_step)
+        result = TrainResult(self.run_dir, 0, 0, False, None)
+        budget = math.inf if stop_after_steps is None else stop_after_steps
+        while self.state.stage_index < len(self.config.stages):
+            if len(result.losses) >= budget:
+                break
+            if not self._run_stage(result, budget):
+                break
+        broadcast_buffers(self.objective, self.context)
+        result.completed = self.state.stage_index >= len(self.config.stages)
+        result.global_step = self.state.global_step
+        result.stage_index = self.state.stage_index
+        result.checkpoint = self.last_checkpoint
+        return result
+
+    def _run_stage(self, result: TrainResult, budget: float) -> bool:
+        """Run the current stage to its end (True) or until ``budget`` steps (False)."""
+        index = self.state.stage_index
+        stage = self.config.stages[index]
+        plan = plan_stage(index, stage, self.model)
+        parameters = select_trainable(self.model, self.pose_net, plan)
+        optimizer = build_optimizer(parameters, stage, self.config.optimizer)
+        if self._optimizer_state is not None:
+            optimizer.load_state_dict(self._optimizer_state)
+            self._optimizer_state = None
+        step_module = self._wrap(self.objective)
+        step_module.train()
+        total = self.stage_length(stage)
+        window = MetricWindow()
+        last_time = time.perf_counter()
+        bar = tqdm(
+            total=total,
+            initial=self.state.stage_step,
+            desc=f"stage {index + 1}/{len(self.config.stages)} {stage.name}",
+            dynamic_ncols=True,
+            disable=not (self.context.is_main and self.config.progress),
+        )
+        try:
+            while self.state.stage_step < total:
+                for batch in self._epoch_loader(index):
+                    terms = self._train_step(step_module, optimizer, parameters, plan, batch)
+                    self._advance()
+                    result.losses.append(terms["loss"])
+                    result.final_terms = terms
+                    window.add(terms)
+                    bar.update(1)
+                    bar.set_postfix(
+                        {k: f"{terms[k]:.4g}" for k in _PROGRESS_TERMS if k in terms}, refresh=False
+                    )
+                    if self.state.global_step % self.config.log_every == 0:
+                        now = time.perf_counter()
+                        self._log(plan, stage, window, now - last_time)
+                        last_time = now
+                    if self.state.stage_step >= total:
+                        break
+                    if len(result.losses) >= budget:
+                        self._save("last.pt", optimizer)
+                        return False
+                    every = self.config.checkpoint_every
+                    if every and self.state.global_step % every == 0:
+                        self._save("last.pt", optimizer)
+                if self.state.batch_in_epoch >= self.steps_per_epoch:
+                    self.state.epoch += 1
+                    self.state.batch_in_epoch = 0
+        finally:
+            bar.close()
+        self.state = TrainState(
+            stage_index=index + 1,
+            global_step=self.state.global_step,
+            ema_updates=self.state.ema_updates,
+        )
+        stage_file = self._save(f"stage{index + 1}_{stage.name}.pt", None)
+        if self.context.is_main:
+            copy_checkpoint(stage_file, self.checkpoint_dir / "last.pt")
+        self.last_checkpoint = self.checkpoint_dir / "last.pt"
+        return True
+
+    def _wrap(self, module: nn.Module) -> nn.Module:
+        """DDP around the objective, rebuilt per stage: DDP fixes its parameter set when built."""
+        if not self.context.distributed:
+            return module
+        device_ids = [self.device.index] if self.device.type == "cuda" else None
+        return DistributedDataParallel(module, device_ids=device_ids)
+
+    def _epoch_loader(self, stage_index: int) -> DataLoader:
+        epoch_key = stage_index * _STAGE_EPOCH_STRIDE + self.state.epoch
+        self.sampler.set_position(epoch_key, self.state.batch_in_epoch * self.config.batch_size)
+        self.dataset.epoch_key = epoch_key
+        # A private generator: otherwise each new iterator draws its worker base seed from the
+        # global torch RNG, at a different point in a resumed run than in the original one.
+        generator = torch.Generator()
+        generator.manual_seed(
+            hash((self.config.seed, stage_index, self.state.epoch, self.context.rank)) % 2**63
+        )
+        return DataLoader(
+            self.dataset,
+            batch_size=self.config.batch_size,
+            sampler=self.sampler,
+            drop_last=True,
+            num_workers=self.config.data.num_workers,
+            pin_memory=self.device.type == "cuda",
+            generator=generator,
+        )
+
+    def _advance(self) -> None:
+        self.state.batch_in_epoch += 1
+        self.state.stage_step += 1
+        self.state.global_step += 1
+
+    # --- one step ------------------------------------------------------------------------
+
+    def _train_step(
+        self,
+        step_module: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        parameters: list[nn.Parameter],
+        plan: StagePlan,
+        batch: dict[str, Any],
+    ) -> dict[str, float]:
+        batch = {
+            k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v
+            for k, v in batch.items()
+        }
+        loss, terms = step_module(batch, flow_loss=plan.flow_loss, generator=self.loss_generator)
+        values = dict(zip(terms, torch.stack(list(terms.values())).tolist(), strict=True))
+        self._check_finite(values, plan)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self._check_gradients(parameters, plan)
+        optimizer.step()
+        if plan.updates_teacher:
+            self.model.update_teacher(self.state.ema_updates)
+            self.state.ema_updates += 1
+        return values
+
+    def _check_finite(self, values: dict[str, float], plan: StagePlan) -> None:
+        """Stop every rank together when any rank's loss has a NaN/Inf term."""
+        bad = [name for name, value in values.items() if not math.isfinite(value)]
+        if not any_rank_true(bool(bad), self.context):
+            return
+        step = self.state.global_step + 1
+        if bad:
+            # Sub-terms first: they say where the NaN came from; the sums only inherit it.
+            bad.sort(key=lambda name: ("/" not in name, name))
+            what = ", ".join(f"{name}={values[name]}" for name in bad)
+        else:
+            what = "on another process"
+        raise NonFiniteLossError(
+            f"non-finite loss at step {step} (stage {plan.index + 1} '{plan.name}'): {what}; "
+            f"training stopped, last good checkpoint: {self._last_good()}"
+        )
+
+    def _check_gradients(self, parameters: list[nn.Parameter], plan: StagePlan) -> None:
+        grads = [p.grad for p in parameters if p.grad is not None]
+        if not grads:
+            return
+        clip = self.config.optimizer.grad_clip_norm
+        if clip is not None:
+            norm = nn.utils.clip_grad_norm_(parameters, clip)
+        else:
+            norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+        if not math.isfinite(float(norm)):  # identical on every rank: DDP averaged the grads
+            raise NonFiniteLossError(
+                f"non-finite gradient at step {self.state.global_step + 1} (stage "
+                f"{plan.index + 1} '{plan.name}'): the loss was finite but its gradient norm is "
+                f"{float(norm)}; training stopped, last good checkpoint: {self._last_good()}"
+            )
+
+    def _last_good(self) -> str:
+        return str(self.last_checkpoint) if self.last_checkpoint else "none written yet"
+
+    # --- logging and checkpoints ---------------------------------------------------------
+
+    def _log(
+        self, plan: StagePlan, stage: StageConfig, window: MetricWindow, seconds: float
+    ) -> None:
+        means = window.flush()
+        if not self.context.is_main:
+            return
+        steps = self.config.log_every
+        self.metrics.write(
+            {
+                "step": self.state.global_step,
+                "stage": plan.name,
+                "stage_index": plan.index,
+                "epoch": self.state.epoch,
+                "lr": stage.lr,
+                "steps_per_second": steps / seconds if seconds > 0 else None,
+                **means,
+            }
+        )
+
+    def _save(self, name: str, optimizer: torch.optim.Optimizer | None) -> Path:
+        """Write a checkpoint on rank 0 (every rank must call: RNG states are gathered)."""
+        broadcast_buffers(self.objective, self.context)
+        rng = gather_objects(capture_rng_state(), self.context)
+        generators = gather_objects(self.loss_generator.get_state(), self.context)
+        path = self.checkpoint_dir / name
+        if self.context.is_main:
+            save_checkpoint(
+                path,
+                {
+                    "variant": self.config.variant,
+                    "model": self.model.state_dict(),
+                    "pose": self.pose_net.state_dict(),
+                    "optimizer": None if optimizer is None else optimizer.state_dict(),
+                    "state": asdict(self.state),
+                    "world_size": self.context.world_size,
+                    "rng": rng,
+                    "loss_generator": generators,
+                    "config": self.config.to_dict(),
+                },
+            )
+        self.last_checkpoint = path
+        return path
+
+    def _resume(self, path: Path) -> None:
+        checkpoint = load_checkpoint(path, expected_variant=self.config.variant)
+        self.model.load_state_dict(checkpoint["model"])
+        self.pose_net.load_state_dict(checkpoint["pose"])
+        self.state = TrainState(**checkpoint["state"])
+        if self.state.stage_index > len(self.config.stages):
+            raise ValueError(
+                f"checkpoint {path} is past stage {self.state.stage_index}, but the config "
+                f"has only {len(self.config.stages)} stages"
+            )
+        saved_names = [s["name"] for s in checkpoint["config"]["stages"]]
+        names = [s.name for s in self.config.stages]
+        if saved_names[: self.state.stage_index + 1] != names[: self.state.stage_index + 1]:
+            warnings.warn(
+                f"resuming {path}: its stages were {saved_names}, this config has {names}",
+                stacklevel=2,
+            )
+        self._optimizer_state = checkpoint["optimizer"]
+        rank = self.context.rank
+        saved_world = checkpoint["world_size"]
+        if saved_world != self.context.world_size:
+            warnings.warn(
+                f"resuming {path} written by {saved_world} processes with "
+                f"{self.context.world_size}: the data order will differ from the original run",
+                stacklevel=2,
+            )
+        source = rank if rank < saved_world else 0
+        restore_rng_state(checkpoint["rng"][source])
+        self.loss_generator.set_state(checkpoint["loss_generator"][source])
+        self.last_checkpoint = path

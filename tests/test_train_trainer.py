@@ -1,0 +1,204 @@
+"""The staged trainer on a tiny synthetic dataset: stages, EMA, logs, checkpoints, resume, NaN.
+
+Everything runs at 64x128 with batch 1 and 1-2 steps per stage, single-threaded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+import flowdepth.train.objective as objective_module
+from flowdepth.data.synthetic import SyntheticConfig, generate_dataset
+from flowdepth.train import CheckpointError, Trainer, load_checkpoint, load_config
+from flowdepth.train.trainer import NonFiniteLossError
+
+HEIGHT, WIDTH = 64, 128
+
+
+@pytest.fixture(scope="session")
+def synthetic_raw(tmp_path_factory):
+    """A 2-sequence synthetic dataset (4 training snippets) at 64x128; its KITTI-raw root."""
+    out = tmp_path_factory.mktemp("synthetic")
+    config = SyntheticConfig(
+        height=HEIGHT, width=WIDTH, num_sequences=2, frames_per_sequence=6, num_test_sequences=1
+    )
+    generate_dataset(out, config)
+    return out / "raw"
+
+
+def tiny_config(raw, run_dir, *overrides, steps=(1, 1, 1)):
+    return load_config(
+        None,
+        [
+            f"data.root={json.dumps(str(raw))}",
+            f"output_dir={json.dumps(str(run_dir))}",
+            f"data.height={HEIGHT}",
+            f"data.width={WIDTH}",
+            "batch_size=1",
+            "threads=1",
+            "progress=false",
+            "log_every=1",
+            "device=cpu",
+            *(f"stages.{i}.max_steps={n}" for i, n in enumerate(steps)),
+            *overrides,
+        ],
+    )
+
+
+def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def changed(before, after, prefix: str) -> bool:
+    keys = [k for k in before if k.startswith(prefix) and before[k].is_floating_point()]
+    assert keys, f"no parameters under {prefix}"
+    return any(not torch.equal(before[k], after[k]) for k in keys)
+
+
+@pytest.fixture(scope="module")
+def full_run(synthetic_raw, tmp_path_factory):
+    """Variant VI through all three stages, 2 + 2 + 1 steps, uninterrupted."""
+    run_dir = tmp_path_factory.mktemp("full_run")
+    config = tiny_config(synthetic_raw, run_dir, steps=(2, 2, 1))
+    trainer = Trainer(config)
+    return config, trainer, trainer.fit()
+
+
+def test_full_run_writes_config_metrics_and_checkpoints(full_run):
+    config, _, result = full_run
+    assert result.completed and result.global_step == 5 and len(result.losses) == 5
+    assert all(math.isfinite(x) for x in result.losses)
+    run_dir = result.run_dir
+    assert load_config(run_dir / "config.json") == config
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5]
+    assert [r["stage"] for r in rows] == ["depth", "depth", "flow", "flow", "f2d"]
+    assert "flow" not in rows[0] and "flow" in rows[2] and "depth/reprojection" in rows[0]
+    assert all(r["steps_per_second"] > 0 for r in rows)
+    names = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+    assert names == ["last.pt", "stage1_depth.pt", "stage2_flow.pt", "stage3_f2d.pt"]
+    checkpoint = load_checkpoint(result.checkpoint, expected_variant="VI")
+    assert checkpoint["state"]["stage_index"] == 3 and checkpoint["state"]["global_step"] == 5
+    assert checkpoint["state"]["ema_updates"] == 3  # one per step of the flow and f2d stages
+    assert any(k.startswith("teacher.") for k in checkpoint["model"])
+    assert checkpoint["config"] == config.to_dict()
+
+
+@pytest.mark.parametrize("variant", ["VI", "I"])
+def test_each_stage_trains_exactly_its_parameter_set(synthetic_raw, tmp_path, variant, capsys):
+    trainer = Trainer(tiny_config(synthetic_raw, tmp_path, f"variant={variant}", "progress=true"))
+    model, pose = trainer.model, trainer.pose_net
+    groups = {
+        "VI": {"encoder": "encoder.", "depth": "depth_decoder.", "flow": "flow_branch."},
+        "I": {
+            "encoder": "baseline.depth_encoder.",
+            "depth": "baseline.depth_decoder.",
+            "flow": "baseline.pwc.",
+        },
+    }[variant]
+
+    start = snapshot(model)
+    pose_start = snapshot(pose)
+    trainer.fit(stop_after_steps=1)  # stage 1: depth
+    after_depth = snapshot(model)
+    assert changed(start, after_depth, groups["encoder"])
+    assert changed(start, after_depth, groups["depth"])
+    assert changed(pose_start, snapshot(pose), "")
+    assert not changed(start, after_depth, groups["flow"])
+    if variant == "VI":
+        assert not changed(start, after_depth, "f2d.")
+        assert not changed(start, after_depth, "teacher.")  # no EMA before the flow stage
+
+    trainer.fit(stop_after_steps=1)  # stage 2: + flow
+    after_flow = snapshot(model)
+    assert changed(after_depth, after_flow, groups["flow"])
+    assert changed(after_depth, after_flow, groups["encoder"])
+    if variant == "VI":
+        assert not changed(after_depth, after_flow, "f2d.")
+        # The first EMA update (coefficient 0) copies the student into the teacher.
+        for key, value in after_flow.items():
+            if key.startswith("flow_branch."):
+                assert torch.equal(
+                    after_flow["teacher.teacher." + key[len("flow_branch.") :]], value
+                )
+
+    result = trainer.fit(stop_after_steps=1)  # stage 3: + F2D
+    after_f2d = snapshot(model)
+    if variant == "VI":
+        assert changed(after_flow, after_f2d, "f2d.")
+        assert changed(after_flow, after_f2d, "teacher.")
+    assert result.completed and trainer.state.ema_updates == (2 if variant == "VI" else 0)
+    assert all(not p.requires_grad for n, p in model.named_parameters() if n.startswith("teacher."))
+    err = capsys.readouterr().err  # the progress bar: stage, loss terms, rate
+    assert "stage 1/3 depth" in err and "stage 3/3 f2d" in err and "loss=" in err
+    assert "flow=" in err and ("it/s" in err or "s/it" in err)
+
+
+def test_resume_continues_exactly_like_the_uninterrupted_run(full_run, synthetic_raw, tmp_path):
+    """Interrupt mid stage 1, exactly at the stage boundary and mid stage 2 (Adam state, EMA
+    counter, sampler position and RNG states in play); each resumed step is bitwise equal."""
+    _, uninterrupted, expected = full_run
+    run_dir = tmp_path / "run"
+    resume = f"resume={json.dumps(str(run_dir))}"
+    losses = []
+    for index, steps in enumerate((1, 1, 1, None)):
+        extra = [resume] if index else []
+        trainer = Trainer(tiny_config(synthetic_raw, run_dir, *extra, steps=(2, 2, 1)))
+        part = trainer.fit(stop_after_steps=steps)
+        losses += part.losses
+        # The very next loss after each resume is the uninterrupted run's, bitwise.
+        assert losses == expected.losses[: len(losses)]
+    assert part.completed and part.global_step == expected.global_step
+    final, reference = snapshot(trainer.model), snapshot(uninterrupted.model)
+    assert all(torch.equal(final[k], reference[k]) for k in reference)
+    rows = (run_dir / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4, 5]
+
+
+def test_nan_in_a_loss_term_stops_and_keeps_the_last_good_checkpoint(
+    synthetic_raw, tmp_path, monkeypatch
+):
+    real_depth_loss = objective_module.depth_loss
+    calls = {"n": 0}
+
+    def depth_loss_nan_on_third_call(*args, **kwargs):
+        loss, terms = real_depth_loss(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            terms = dict(terms, reprojection=torch.tensor(float("nan")))
+            loss = loss * float("nan")
+        return loss, terms
+
+    monkeypatch.setattr(objective_module, "depth_loss", depth_loss_nan_on_third_call)
+    trainer = Trainer(tiny_config(synthetic_raw, tmp_path, steps=(1, 1, 1)))
+    with pytest.raises(
+        NonFiniteLossError,
+        match=r"step 2 \(stage 2 'flow'\): depth/reprojection=nan, depth=nan, loss=nan.*"
+        r"last good checkpoint: .*last.pt",
+    ):
+        trainer.fit()
+    last = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    assert last["state"]["global_step"] == 1
+    steps = [json.loads(r)["step"] for r in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1]
+
+
+def test_checkpoint_of_another_variant_or_tampered_is_refused(full_run, synthetic_raw, tmp_path):
+    _, _, result = full_run
+    with pytest.raises(CheckpointError, match="belongs to variant VI, but this run uses variant V"):
+        Trainer(
+            tiny_config(
+                synthetic_raw, tmp_path, "variant=V", f"resume={json.dumps(str(result.checkpoint))}"
+            )
+        )
+    body = torch.load(result.checkpoint, weights_only=True)
+    key = next(k for k in body["model"] if k.startswith("encoder."))
+    body["model"][key] = body["model"][key] + 1
+    tampered = tmp_path / "tampered.pt"
+    torch.save(body, tampered)
+    with pytest.raises(CheckpointError, match="integrity check"):
+        Trainer(tiny_config(synthetic_raw, tmp_path, f"resume={json.dumps(str(tampered))}"))
