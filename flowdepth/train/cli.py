@@ -63,7 +63,9 @@ def run_training(config: TrainConfig):
         shutdown_distributed(trainer.context)
     if trainer.context.is_main:
         terms = ", ".join(
-            f"{k}={v:.4g}" for k, v in result.final_terms.items() if k in ("loss", "depth", "flow")
+            f"{k}={result.final_terms[k]:.4g}"
+            for k in ("loss", "depth", "flow")
+            if k in result.final_terms
         )
         print(f"flowdepth train: {result.global_step} steps, final {terms or '-'}")
         print(f"flowdepth train: checkpoint {result.checkpoint}")

@@ -26,6 +26,11 @@ class MetricWindow:
             self._sums[name] += value
             self._counts[name] += 1
 
+    @property
+    def steps(self) -> int:
+        """Steps added since the last flush (the count of the most frequent name)."""
+        return max(self._counts.values(), default=0)
+
     def flush(self) -> dict[str, float]:
         """Means of everything added since the last flush; resets the window."""
         means = {name: self._sums[name] / self._counts[name] for name in self._sums}

@@ -236,6 +236,8 @@ class Trainer:
                     if self.state.stage_step >= total:
                         break
                     if len(result.losses) >= budget:
+                        if window.steps:
+                            self._log(plan, stage, window, time.perf_counter() - last_time)
                         self._save("last.pt", optimizer)
                         return False
                     every = self.config.checkpoint_every
@@ -246,6 +248,8 @@ class Trainer:
                     self.state.batch_in_epoch = 0
         finally:
             bar.close()
+        if window.steps:  # the stage's last steps since the previous row
+            self._log(plan, stage, window, time.perf_counter() - last_time)
         self.state = TrainState(
             stage_index=index + 1,
             global_step=self.state.global_step,
@@ -356,10 +360,10 @@ class Trainer:
     def _log(
         self, plan: StagePlan, stage: StageConfig, window: MetricWindow, seconds: float
     ) -> None:
+        steps = window.steps
         means = window.flush()
         if not self.context.is_main:
             return
-        steps = self.config.log_every
         self.metrics.write(
             {
                 "step": self.state.global_step,
