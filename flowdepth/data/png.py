@@ -226,8 +226,9 @@ def _png_chunk(kind: bytes, payload: bytes) -> bytes:
     )
 
 
-def encode_png(array: np.ndarray) -> bytes:
-    """Encode ``(H, W)`` or ``(H, W, C)`` (C = 1..4) uint8/uint16 samples as PNG bytes."""
+def encode_png(array: np.ndarray, level: int = COMPRESSION_LEVEL) -> bytes:
+    """Encode ``(H, W)`` or ``(H, W, C)`` (C = 1..4) uint8/uint16 samples as PNG bytes
+    (``level``: zlib compression level 0-9; the bytes are a pure function of both)."""
     array = _check_image_array(array)
     height, width = array.shape[:2]
     channels = 1 if array.ndim == 2 else array.shape[2]
@@ -252,14 +253,14 @@ def encode_png(array: np.ndarray) -> bytes:
     return (
         PNG_SIGNATURE
         + _png_chunk(b"IHDR", header)
-        + _png_chunk(b"IDAT", zlib.compress(raw, COMPRESSION_LEVEL))
+        + _png_chunk(b"IDAT", zlib.compress(raw, level))
         + _png_chunk(b"IEND", b"")
     )
 
 
-def write_png(path: str | Path, array: np.ndarray) -> None:
+def write_png(path: str | Path, array: np.ndarray, level: int = COMPRESSION_LEVEL) -> None:
     """Write ``array`` (see :func:`encode_png`) to ``path``; parent folders are created."""
-    data = encode_png(array)
+    data = encode_png(array, level)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(data)

@@ -53,16 +53,22 @@ def octave_weight(wavelength, footprint: np.ndarray) -> np.ndarray:
 
 def fractal_noise(x, y, seed, footprint, base_wavelength: float, octaves: int, gain: float = 0.55):
     """Zero-mean multi-octave noise (roughly in [-0.6, 0.6]) with footprint-faded octaves."""
-    total = np.zeros(np.shape(x))
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    footprint = np.broadcast_to(np.asarray(footprint, np.float64), x.shape)
+    total = np.zeros(x.shape)
     amplitude = 1.0
     seed = np.asarray(seed, np.int64)
     for octave in range(octaves):
         wavelength = base_wavelength / 2.0**octave
         weight = amplitude * octave_weight(wavelength, footprint)
-        if np.any(weight > 0):
-            total += weight * (
-                value_noise(x / wavelength, y / wavelength, seed + 7919 * octave) - 0.5
-            )
+        active = np.flatnonzero(weight > 0)
+        if len(active) == len(total):
+            noise = value_noise(x / wavelength, y / wavelength, seed + 7919 * octave)
+            total += weight * (noise - 0.5)
+        elif len(active):  # fine octaves only matter on the nearest surfaces
+            s = seed if seed.ndim == 0 else seed[active]
+            noise = value_noise(x[active] / wavelength, y[active] / wavelength, s + 7919 * octave)
+            total[active] += weight[active] * (noise - 0.5)
         amplitude *= gain
     return total
 
