@@ -177,11 +177,32 @@ def test_f2d_feeds_depth(models, variant):
         assert change > 1e-5
     else:
         assert change == 0.0
+    # F2D refines frame t only; frame t+1's depth is the plain decoder's
+    assert _max_change(reference.disp_t1, perturbed.disp_t1) == 0.0
     if variant in WITH_EMA:
         student = flow_estimators(model.flow_branch)
         moved = _run(model, images, hooks_on=student, make_delta=lambda f: torch.full_like(f, 1.5))
         assert _max_change(reference.disp_t, moved.disp_t) == 0.0
         assert _max_change(reference.flow, moved.flow) > 1e-3  # training returns the student
+
+
+@pytest.mark.parametrize("variant", ["I", "V", "VI"])
+def test_backward_flag_only_adds_the_backward_flow(models, variant):
+    model = models[variant].train()
+    images = image_pair(2, 64, 64)
+    with torch.no_grad():
+        one_way, both_ways = model(*images), model(*images, backward=True)
+    assert one_way.flow_backward is None and len(both_ways.flow_backward) == len(both_ways.flow)
+    backward_flow = both_ways.flow_backward
+    both_ways.flow_backward = None
+    for a, b in zip(all_tensors(one_way), all_tensors(both_ways), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    if variant not in WITH_F2D:
+        # swapping the frames turns the backward flow into the forward one (with F2D it does
+        # not: the backward pairs read frame t's F2D-refined depth features)
+        with torch.no_grad():
+            swapped = model(images[1], images[0])
+        torch.testing.assert_close(swapped.flow[1], backward_flow[1], atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("variant", ["IV", "VI"])

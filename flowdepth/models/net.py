@@ -7,16 +7,17 @@ Data flow of one call, top-down (shared-encoder variants II-VI):
    a. depth decoder ``upconv(i, 0)`` gives Φ_depth for both frames;
    b. each running flow branch (student, and in training the EMA teacher) fuses
       Φ_en ⊕ Φ_depth (D2F), builds dual-head masks, warps frame t+1 by the coarser flow,
-      correlates and estimates this level's flow;
-   c. F2D refines Φ_depth of every first frame with the flow of the branch that feeds it
+      correlates and estimates this level's flow (t -> t+1, and t+1 -> t when asked);
+   c. F2D refines Φ_depth of frame t with the flow t -> t+1 of the branch that feeds it
       (the teacher with EMA, else the student);
    d. the depth decoder upsamples, adds the skip and predicts the disparity.
 3. The last depth level (1/2 -> 1/1) and the x4 flow upsampling finish the outputs.
 
-Why both flow directions run whenever F2D is on: the depth features of frame t+1 that D2F
-reads are themselves F2D-refined by the flow t+1 -> t, so frame t+1 is the "first frame" of
-the reversed pair in the same batched pass. Without F2D only t -> t+1 runs unless
-``backward=True``.
+F2D refines frame t only (the paper's Φ̃_t): frame t+1's depth features, which D2F reads,
+come from the same decoder without refinement, so ``disp_t1`` carries no F2D. This keeps
+inference at one flow direction (the paper's FPS: F2D costs 7 %, not a second flow pass), and
+makes every output independent of ``backward``, which only adds the t+1 -> t flow (its pairs
+read frame t+1's unrefined and frame t's refined depth features).
 """
 
 from __future__ import annotations
@@ -228,7 +229,7 @@ class FlowDepthNet(nn.Module):
         self, image_t: torch.Tensor, image_t1: torch.Tensor, backward: bool, with_disp_t1: bool
     ) -> FlowDepthOutput:
         batch = image_t.shape[0]
-        pairing = FramePairing(batch, bidirectional=backward or self.f2d is not None)
+        pairing = FramePairing(batch, bidirectional=backward)
         features = self.encoder(torch.cat([image_t, image_t1]))
         output_branch, f2d_branch, running = self._branches()
         states = {id(branch): BranchState() for branch in running}
@@ -249,13 +250,17 @@ class FlowDepthNet(nn.Module):
                         states[id(branch)],
                     )
             if self.f2d is not None:
-                fed = results[id(f2d_branch)]
-                depth_feature = self.f2d[flow_level](depth_feature, fed.first, fed.second, fed.flow)
+                fed = results[id(f2d_branch)]  # pair rows [0, B) are t -> t+1 in both pairings
+                refined_t = self.f2d[flow_level](
+                    depth_feature[:batch], fed.first[:batch], fed.second[:batch], fed.flow[:batch]
+                )
+                depth_feature = torch.cat([refined_t, depth_feature[batch:]])
+            if depth_level == 1 and not with_disp_t1:
+                # frame t+1's depth is needed no further than D2F's last read (1/4)
+                depth_feature, features = depth_feature[:batch], [f[:batch] for f in features]
             x, disp = self.depth_decoder.level_output(depth_level, depth_feature, features)
             if disp is not None:
                 disps.insert(0, disp)
-        if not with_disp_t1:
-            x = x[:batch]
         x, disp = self.depth_decoder.level_output(
             0, self.depth_decoder.level_feature(0, x), features
         )

@@ -15,7 +15,8 @@ class FlowDepthOutput:
 
     Attributes:
         disp_t, disp_t1: sigmoid disparities of frame t / t+1 at monodepth2 scales 0..3;
-            scale s is (B, 1, H / 2^s, W / 2^s). ``disp_t1`` is empty from ``predict``.
+            scale s is (B, 1, H / 2^s, W / 2^s). ``disp_t1`` is empty from ``predict``; with
+            F2D only ``disp_t`` is refined by the flow (``disp_t1`` is the plain decoder's).
         flow: forward flow F_t->t+1. ``flow[0]`` is (B, 2, H, W) (the finest estimate upsampled
             x4); ``flow[k]`` for k >= 1 is (B, 2, H / 2^(k+1), W / 2^(k+1)): 1/4 (context-refined),
             1/8, 1/16, 1/32, and for the PWC-Net baseline (variant I) also 1/64. Every level is in
