@@ -1,0 +1,98 @@
+"""correlation: every CPU backend against the reference, gradcheck, layouts and sizes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, assert_matches_reference, make, use_backend
+
+import flowdepth_ops
+from flowdepth_ops import reference
+
+
+@pytest.fixture(params=BACKENDS_ON_CPU)
+def backend(request):
+    if request.param == "cpp" and not CPP_BUILT:
+        pytest.skip("flowdepth_ops._C is not built")
+    with use_backend(request.param):
+        yield request.param
+
+
+def check(
+    shape, max_displacement, dilation_patch=1, layout="contiguous", dtype=torch.float32, seed=0
+):
+    f1 = make(shape, dtype=dtype, layout=layout, seed=seed)
+    f2 = make(shape, dtype=dtype, layout=layout, seed=seed + 1)
+    assert_matches_reference(
+        flowdepth_ops.correlation,
+        reference.correlation,
+        (f1, f2),
+        (max_displacement, dilation_patch),
+        dtype,
+    )
+
+
+@pytest.mark.parametrize("channels", [1, 3, 32, 196])
+@pytest.mark.parametrize("max_displacement", [0, 1, 2, 3, 4])
+def test_channels_and_displacements(backend, channels, max_displacement):
+    check((1, channels, 7, 9), max_displacement, seed=channels * 10 + max_displacement)
+
+
+@pytest.mark.parametrize("dilation_patch", [1, 2])
+@pytest.mark.parametrize("batch", [0, 1, 3])
+def test_batch_and_dilation(backend, batch, dilation_patch):
+    check((batch, 5, 11, 13), 3, dilation_patch, seed=batch)
+
+
+@pytest.mark.parametrize("layout", ["channels_last", "strided"])
+def test_layouts(backend, layout):
+    check((2, 6, 9, 11), 2, 2, layout=layout)
+
+
+@pytest.mark.parametrize(
+    "shape, max_displacement, dilation_patch",
+    [((2, 3, 3, 4), 4, 1), ((1, 2, 5, 3), 2, 3), ((1, 4, 1, 1), 1, 1)],
+)
+def test_displacement_larger_than_image(backend, shape, max_displacement, dilation_patch):
+    check(shape, max_displacement, dilation_patch)
+
+
+def test_layout_and_values_match_design():
+    """Row-major (dy, dx) channels, mean over C, zero outside: checked on a hand-made case."""
+    f1 = torch.zeros(1, 2, 3, 4)
+    f2 = torch.zeros(1, 2, 3, 4)
+    f1[0, :, 1, 1] = torch.tensor([1.0, 3.0])
+    f2[0, :, 2, 3] = torch.tensor([2.0, 4.0])  # displacement dy = +1, dx = +2 from (1, 1)
+    out = flowdepth_ops.correlation(f1, f2, max_displacement=2)
+    assert out.shape == (1, 25, 3, 4)
+    expected = torch.zeros_like(out)
+    expected[0, (1 + 2) * 5 + (2 + 2), 1, 1] = (1 * 2 + 3 * 4) / 2
+    torch.testing.assert_close(out, expected)
+    dilated = flowdepth_ops.correlation(f1, f2, max_displacement=1, dilation_patch=2)
+    assert dilated.abs().sum() == 0  # dy = 1 is not a multiple of 2
+
+
+def test_output_is_contiguous_and_keeps_dtype(backend):
+    f = make((1, 3, 4, 5), dtype=torch.float64, layout="channels_last")
+    out = flowdepth_ops.correlation(f, f, 1)
+    assert out.dtype == torch.float64 and out.shape == (1, 9, 4, 5)
+
+
+@pytest.mark.parametrize("dilation_patch", [1, 2])
+def test_gradcheck_float64(backend, dilation_patch):
+    f1 = make((2, 3, 5, 6), dtype=torch.float64, seed=5, requires_grad=True)
+    f2 = make((2, 3, 5, 6), dtype=torch.float64, seed=6, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda a, b: flowdepth_ops.correlation(a, b, 2, dilation_patch), (f1, f2), fast_mode=True
+    )
+
+
+def test_nan_and_inf_propagate_as_values(backend):
+    f1 = make((1, 2, 5, 5))
+    f2 = make((1, 2, 5, 5), seed=1)
+    f1[0, 0, 2, 2] = float("nan")
+    f2[0, 1, 0, 0] = float("inf")
+    out = flowdepth_ops.correlation(f1, f2, 1)
+    assert out[0, :, 2, 2].isnan().all()
+    assert out[0, 4, 0, 0].isinf()
+    assert torch.isfinite(out[0, :, 4, 4]).all()

@@ -1,0 +1,215 @@
+"""Dispatch, registration (opcheck, torch.compile), determinism and the fallback without _C."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from ops_samples import (
+    CPP_BUILT,
+    leaf_copies,
+    make,
+    make_masks,
+    run_python,
+    sample_inputs,
+    use_backend,
+)
+
+import flowdepth_ops
+from flowdepth_ops import reference
+
+needs_cpp = pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+
+
+def test_available_backends_explain_themselves():
+    backends = flowdepth_ops.available_backends()
+    assert set(backends) == {"cpp", "triton", "reference"}
+    assert backends["reference"][0] is True
+    assert backends["cpp"][0] is CPP_BUILT
+    for available, reason in backends.values():
+        assert isinstance(available, bool) and reason
+    if not torch.cuda.is_available():
+        assert backends["triton"][0] is False and "CUDA" in backends["triton"][1]
+
+
+def test_unknown_backend_name_is_rejected(monkeypatch):
+    monkeypatch.setenv("FLOWDEPTH_OPS_BACKEND", "fortran")
+    with pytest.raises(ValueError, match="FLOWDEPTH_OPS_BACKEND"):
+        flowdepth_ops.correlation(make((1, 2, 3, 3)), make((1, 2, 3, 3)), 1)
+
+
+@needs_cpp
+def test_forced_cpp_rejects_half_precision_with_type_error():
+    with use_backend("cpp"), pytest.raises(TypeError, match="bfloat16"):
+        flowdepth_ops.correlation(make((1, 2, 3, 3)).bfloat16(), make((1, 2, 3, 3)).bfloat16(), 1)
+
+
+def test_auto_dispatch_falls_back_to_reference_for_bfloat16():
+    f1, f2 = make((1, 4, 5, 6)).bfloat16(), make((1, 4, 5, 6), seed=1).bfloat16()
+    torch.testing.assert_close(
+        flowdepth_ops.correlation(f1, f2, 1), reference.correlation(f1, f2, 1)
+    )
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only message")
+def test_forced_triton_without_cuda_says_why(monkeypatch):
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    with use_backend("triton"), pytest.raises(RuntimeError, match="triton: not available"):
+        flowdepth_ops.correlation(make((1, 2, 3, 3)), make((1, 2, 3, 3)), 1)
+
+
+def test_fallback_without_extension_warns_once_and_never_imports_triton():
+    result = run_python(
+        """
+        import importlib.abc, sys, warnings
+        class BlockExtension(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path, target=None):
+                if name == "flowdepth_ops._C":
+                    raise ImportError("not built (blocked by the test)")
+        sys.meta_path.insert(0, BlockExtension())
+        import torch, flowdepth_ops
+        from flowdepth_ops import reference
+        f = torch.randn(1, 3, 5, 6)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = flowdepth_ops.correlation(f, f.flip(-1), 2)
+            flowdepth_ops.backward_warp(f, torch.zeros(1, 2, 5, 6))
+        assert torch.equal(out, reference.correlation(f, f.flip(-1), 2))
+        messages = [str(w.message) for w in caught]
+        assert len(messages) == 1 and "pip install -e . --no-build-isolation" in messages[0], messages
+        available, why = flowdepth_ops.available_backends()["cpp"]
+        assert not available and "not built" in why, why
+        assert "triton" not in sys.modules, "triton imported on a CPU-only path"
+        print("ok")
+        """
+    )
+    assert result.returncode == 0 and "ok" in result.stdout, result.stderr
+
+
+@needs_cpp
+def test_cpu_ops_do_not_import_triton():
+    result = run_python(
+        """
+        import sys, torch, flowdepth_ops
+        f = torch.randn(1, 3, 5, 6, requires_grad=True)
+        m = torch.rand(1, 2, 5, 6)
+        flowdepth_ops.correlation(f, f, 2).sum().backward()
+        flowdepth_ops.backward_warp(f, torch.zeros(1, 2, 5, 6)).sum().backward()
+        flowdepth_ops.dual_head_correlation(f, m, f, m, 1)
+        flowdepth_ops.compat.spatial_correlation_sample(f, f, patch_size=3)
+        assert "triton" not in sys.modules and "flowdepth_ops.triton" not in sys.modules
+        print("ok")
+        """
+    )
+    assert result.returncode == 0 and "ok" in result.stdout, result.stderr
+
+
+@needs_cpp
+@pytest.mark.parametrize("sample", sample_inputs(), ids=lambda s: f"{s.op}-{s.description}")
+def test_opcheck_forward_ops(sample):
+    torch.library.opcheck(getattr(torch.ops.flowdepth_ops, sample.op), sample.args)
+
+
+@needs_cpp
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_opcheck_backward_ops(layout):
+    f1, f2 = make((2, 3, 5, 6), layout=layout), make((2, 3, 5, 6), layout=layout, seed=1)
+    flow, masks = make((2, 2, 5, 6), layout=layout, seed=2), make_masks((2, 2, 5, 6), layout=layout)
+    ops = torch.ops.flowdepth_ops
+    torch.library.opcheck(ops.correlation_backward, (make((2, 25, 5, 6), seed=3), f1, f2, 2, 1))
+    torch.library.opcheck(
+        ops.backward_warp_backward, (make((2, 3, 5, 6), seed=4), f1, flow, "border")
+    )
+    torch.library.opcheck(ops.dual_head_product_backward, (make((2, 6, 5, 6), seed=5), f1, masks))
+
+
+def all_ops(f1, f2, flow, m1, m2):
+    """Every public op once; returns one scalar so forward and backward can be compared."""
+    return (
+        flowdepth_ops.correlation(f1, f2, 2).square().sum()
+        + flowdepth_ops.correlation(f1, f2, 1, 2).sum()
+        + flowdepth_ops.backward_warp(f2, flow, "zeros").square().sum()
+        + flowdepth_ops.backward_warp(f2, flow, "border").sum()
+        + (flowdepth_ops.backward_warp_mask(flow) * f1[:, :1]).sum()
+        + flowdepth_ops.dual_head_product(f1, m1).square().sum()
+        + flowdepth_ops.dual_head_correlation(f1, m1, f2, m2, 1).sum()
+        + flowdepth_ops.warp_correlation(f1, f2, flow, 1).sum()
+    )
+
+
+def all_op_inputs(dtype=torch.float32, shape=(2, 3, 6, 7)):
+    b, _, h, w = shape
+    return leaf_copies(
+        [
+            make(shape, dtype=dtype, seed=1),
+            make(shape, dtype=dtype, seed=2),
+            make((b, 2, h, w), dtype=dtype, seed=3, scale=2.0),
+            make_masks((b, 2, h, w), dtype=dtype, seed=4),
+            make_masks((b, 2, h, w), dtype=dtype, seed=5),
+        ]
+    )
+
+
+def forward_backward(fn, inputs):
+    out = fn(*inputs)
+    return [out.detach(), *torch.autograd.grad(out, inputs)]
+
+
+@needs_cpp
+def test_torch_compile_fullgraph_matches_eager():
+    inputs = all_op_inputs()
+    eager = forward_backward(all_ops, inputs)
+    compiled = forward_backward(torch.compile(all_ops, fullgraph=True, backend="aot_eager"), inputs)
+    for got, expected in zip(compiled, eager, strict=True):
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+OPS_FOR_THREADS = {
+    "correlation": lambda f1, f2, flow, m1, m2: flowdepth_ops.correlation(f1, f2, 4),
+    "correlation_dilated": lambda f1, f2, flow, m1, m2: flowdepth_ops.correlation(f1, f2, 2, 2),
+    "warp_zeros": lambda f1, f2, flow, m1, m2: flowdepth_ops.backward_warp(f2, flow, "zeros"),
+    "warp_border": lambda f1, f2, flow, m1, m2: flowdepth_ops.backward_warp(f2, flow, "border"),
+    "mask": lambda f1, f2, flow, m1, m2: flowdepth_ops.backward_warp_mask(flow),
+    "dual_head_product": lambda f1, f2, flow, m1, m2: flowdepth_ops.dual_head_product(f1, m1),
+    "dual_head_correlation": lambda f1, f2, flow, m1, m2: flowdepth_ops.dual_head_correlation(
+        f1, m1, f2, m2, 3
+    ),
+}
+
+
+def op_outputs_and_grads(fn, inputs):
+    """The op's output and its vector-Jacobian product with a fixed weight (no torch sums)."""
+    out = fn(*inputs)
+    if not out.requires_grad:
+        return [out]
+    weight = make(out.shape, seed=99)
+    grads = torch.autograd.grad(out, inputs, weight, allow_unused=True)
+    return [out.detach(), *(g for g in grads if g is not None)]
+
+
+@needs_cpp
+def test_parallel_for_uses_two_threads():
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert torch.ops.flowdepth_ops._parallel_workers(8) == 2, "built without -fopenmp?"
+        torch.set_num_threads(1)
+        assert torch.ops.flowdepth_ops._parallel_workers(8) == 1
+    finally:
+        torch.set_num_threads(previous)
+
+
+@needs_cpp
+@pytest.mark.parametrize("op", sorted(OPS_FOR_THREADS))
+def test_one_and_two_threads_are_bitwise_identical(op):
+    previous = torch.get_num_threads()
+    inputs = all_op_inputs(shape=(2, 8, 24, 40))  # several tasks per parallel_for
+    results = {}
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            results[threads] = op_outputs_and_grads(OPS_FOR_THREADS[op], inputs)
+    finally:
+        torch.set_num_threads(previous)
+    assert len(results[1]) == len(results[2]) >= 1
+    for one, two in zip(results[1], results[2], strict=True):
+        assert torch.equal(one, two)

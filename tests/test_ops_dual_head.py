@@ -1,0 +1,98 @@
+"""dual_head_product and dual_head_correlation / warp_correlation against their compositions."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from ops_samples import (
+    BACKENDS_ON_CPU,
+    CPP_BUILT,
+    assert_matches_reference,
+    make,
+    make_masks,
+    use_backend,
+)
+
+import flowdepth_ops
+from flowdepth_ops import reference
+
+
+@pytest.fixture(params=BACKENDS_ON_CPU)
+def backend(request):
+    if request.param == "cpp" and not CPP_BUILT:
+        pytest.skip("flowdepth_ops._C is not built")
+    with use_backend(request.param):
+        yield request.param
+
+
+@pytest.mark.parametrize(
+    "batch, channels, heads, layout",
+    [
+        (1, 1, 2, "contiguous"),
+        (3, 3, 2, "contiguous"),
+        (2, 32, 2, "channels_last"),
+        (1, 196, 1, "strided"),
+        (0, 4, 2, "contiguous"),
+        (2, 5, 3, "contiguous"),
+    ],
+)
+def test_product_matches_reference(backend, batch, channels, heads, layout):
+    features = make((batch, channels, 5, 7), layout=layout, seed=channels)
+    masks = make_masks((batch, heads, 5, 7), layout=layout, seed=heads)
+    assert_matches_reference(
+        flowdepth_ops.dual_head_product, reference.dual_head_product, (features, masks)
+    )
+
+
+def test_product_layout_is_head_major(backend):
+    features = make((2, 3, 4, 5))
+    masks = make_masks((2, 2, 4, 5), seed=1)
+    out = flowdepth_ops.dual_head_product(features, masks)
+    assert out.shape == (2, 6, 4, 5)
+    torch.testing.assert_close(out[:, 1 * 3 + 2], masks[:, 1] * features[:, 2])
+
+
+def test_product_gradcheck_float64(backend):
+    features = make((2, 3, 4, 5), dtype=torch.float64, requires_grad=True)
+    masks = make_masks((2, 2, 4, 5), dtype=torch.float64, seed=1, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        flowdepth_ops.dual_head_product, (features, masks), fast_mode=True
+    )
+
+
+@pytest.mark.parametrize("max_displacement, dilation_patch", [(0, 1), (2, 1), (3, 2)])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_dual_head_correlation_equals_composition(
+    backend, max_displacement, dilation_patch, layout
+):
+    f1, f2 = make((2, 6, 7, 9), layout=layout, seed=1), make((2, 6, 7, 9), layout=layout, seed=2)
+    m1, m2 = (
+        make_masks((2, 2, 7, 9), layout=layout, seed=3),
+        make_masks((2, 2, 7, 9), layout=layout, seed=4),
+    )
+    assert_matches_reference(
+        flowdepth_ops.dual_head_correlation,
+        reference.dual_head_correlation,
+        (f1, m1, f2, m2),
+        (max_displacement, dilation_patch),
+    )
+
+
+def test_dual_head_correlation_gradcheck_float64(backend):
+    f1, f2 = (make((1, 3, 4, 5), dtype=torch.float64, seed=s, requires_grad=True) for s in (1, 2))
+    m1, m2 = (
+        make_masks((1, 2, 4, 5), dtype=torch.float64, seed=s, requires_grad=True) for s in (3, 4)
+    )
+    assert torch.autograd.gradcheck(
+        lambda a, b, c, d: flowdepth_ops.dual_head_correlation(a, b, c, d, 1),
+        (f1, m1, f2, m2),
+        fast_mode=True,
+    )
+
+
+def test_warp_correlation_equals_composition(backend):
+    f1, f2 = make((2, 4, 6, 8), seed=1), make((2, 4, 6, 8), seed=2)
+    flow = make((2, 2, 6, 8), seed=3, scale=2.0)
+    assert_matches_reference(
+        flowdepth_ops.warp_correlation, reference.warp_correlation, (f1, f2, flow), (2, 1)
+    )

@@ -1,0 +1,243 @@
+"""backward_warp / backward_warp_mask: backends vs reference and grid_sample, real flow data."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, assert_matches_reference, make, use_backend
+
+import flowdepth_ops
+from flowdepth_ops import reference
+
+
+@pytest.fixture(params=BACKENDS_ON_CPU)
+def backend(request):
+    if request.param == "cpp" and not CPP_BUILT:
+        pytest.skip("flowdepth_ops._C is not built")
+    with use_backend(request.param):
+        yield request.param
+
+
+def grid_sample_warp(x, flow, padding_mode="zeros"):
+    """Independent oracle: grid_sample with a normalised grid (H, W > 1)."""
+    _, _, h, w = x.shape
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=x.dtype), torch.arange(w, dtype=x.dtype), indexing="ij"
+    )
+    grid = torch.stack(
+        (2 * (xs + flow[:, 0]) / (w - 1) - 1, 2 * (ys + flow[:, 1]) / (h - 1) - 1), dim=-1
+    )
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+@pytest.mark.parametrize(
+    "shape, layout",
+    [
+        ((1, 1, 7, 9), "contiguous"),
+        ((3, 3, 6, 11), "contiguous"),
+        ((2, 32, 5, 7), "channels_last"),
+        ((2, 4, 9, 5), "strided"),
+        ((0, 3, 4, 5), "contiguous"),
+        ((1, 3, 1, 6), "contiguous"),
+        ((2, 2, 5, 1), "contiguous"),
+    ],
+)
+def test_matches_reference(backend, shape, layout, padding_mode):
+    b, c, h, w = shape
+    x = make(shape, layout=layout, seed=c)
+    flow = make((b, 2, h, w), layout=layout, seed=c + 1, scale=3.0)  # many points fall outside
+    assert_matches_reference(
+        flowdepth_ops.backward_warp, reference.backward_warp, (x, flow), (padding_mode,)
+    )
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_equals_grid_sample(backend, padding_mode):
+    x = make((2, 3, 8, 10), seed=3)
+    flow = make((2, 2, 8, 10), seed=4, scale=2.5)
+    torch.testing.assert_close(
+        flowdepth_ops.backward_warp(x, flow, padding_mode),
+        grid_sample_warp(x, flow, padding_mode),
+        rtol=1e-5,
+        atol=1e-5,
+    )
+
+
+def test_integer_flow_shifts_exactly(backend):
+    x = torch.arange(20.0).view(1, 1, 4, 5)
+    flow = torch.zeros(1, 2, 4, 5)
+    flow[:, 0], flow[:, 1] = -1.0, 1.0  # sample (x - 1, y + 1)
+    out = flowdepth_ops.backward_warp(x, flow)
+    expected = torch.zeros(1, 1, 4, 5)
+    expected[0, 0, :3, 1:] = x[0, 0, 1:, :4]
+    torch.testing.assert_close(out, expected)
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_gradcheck_float64(backend, padding_mode):
+    x = make((2, 3, 5, 6), dtype=torch.float64, seed=1, requires_grad=True)
+    # Fractional flows well away from pixel boundaries, where the warp is differentiable.
+    flow = (
+        torch.rand(2, 2, 5, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        * 0.8
+        + 0.1
+    )
+    flow = (
+        flow + torch.randint(-2, 3, flow.shape, generator=torch.Generator().manual_seed(3))
+    ).requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda a, f: flowdepth_ops.backward_warp(a, f, padding_mode), (x, flow), fast_mode=True
+    )
+
+
+def test_mask_matches_reference_and_bounds(backend):
+    flow = make((2, 2, 6, 7), seed=9, scale=3.0)
+    flow[0, 0, 0, 0] = float("nan")
+    flow[0, :, 1, 1] = torch.tensor([5.0, 4.0])  # lands exactly on the last pixel (6, 5): inside
+    flow[0, :, 1, 2] = torch.tensor([5.0, 0.0])  # x = 7 > W - 1: outside
+    mask = flowdepth_ops.backward_warp_mask(flow)
+    assert mask.shape == (2, 1, 6, 7) and mask.dtype == flow.dtype and not mask.requires_grad
+    torch.testing.assert_close(mask, reference.backward_warp_mask(flow))
+    assert mask[0, 0, 0, 0] == 0 and mask[0, 0, 1, 1] == 1 and mask[0, 0, 1, 2] == 0
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_non_finite_flow_does_not_crash(backend, padding_mode):
+    x = make((1, 2, 4, 5), requires_grad=True)
+    flow = torch.zeros(1, 2, 4, 5)
+    flow[0, 0, 1, 2] = float("nan")
+    flow[0, 1, 2, 3] = float("inf")
+    flow[0, 0, 3, 4] = 1e30
+    flow.requires_grad_(True)
+    out = flowdepth_ops.backward_warp(x, flow, padding_mode)
+    out.sum().backward()
+    assert out[0, :, 1, 2].isnan().all()
+    assert torch.isfinite(out[0, :, 2, 3]).all() and torch.isfinite(out[0, :, 3, 4]).all()
+    assert torch.isfinite(x.grad).all() and torch.isfinite(flow.grad).all()
+
+
+# --- real data: tiny private readers (the data package belongs to another module) ---
+
+
+def read_flo(path: Path) -> torch.Tensor:
+    """Middlebury .flo -> (1, 2, H, W) float32; unknown values (> 1e9) become NaN."""
+    raw = path.read_bytes()
+    magic, width, height = struct.unpack("<fii", raw[:12])
+    assert magic == 202021.25, f"{path} is not a .flo file"
+    uv = np.frombuffer(raw[12:], dtype="<f4", count=2 * width * height).reshape(height, width, 2)
+    flow = torch.from_numpy(uv.copy()).permute(2, 0, 1).unsqueeze(0)
+    return torch.where(flow.abs() > 1e9, torch.nan, flow)
+
+
+def read_ppm(path: Path) -> torch.Tensor:
+    """Binary P6 PPM (maxval 255) -> (1, 3, H, W) float32 in [0, 1]."""
+    raw = path.read_bytes()
+    fields, pos = [], 0
+    while len(fields) < 4:
+        while raw[pos : pos + 1].isspace():
+            pos += 1
+        if raw[pos : pos + 1] == b"#":
+            pos = raw.index(b"\n", pos)
+            continue
+        end = pos
+        while not raw[end : end + 1].isspace():
+            end += 1
+        fields.append(raw[pos:end])
+        pos = end
+    assert fields[0] == b"P6" and fields[3] == b"255"
+    width, height = int(fields[1]), int(fields[2])
+    pixels = np.frombuffer(raw[pos + 1 : pos + 1 + 3 * width * height], dtype=np.uint8)
+    return (
+        torch.from_numpy(pixels.reshape(height, width, 3).copy()).permute(2, 0, 1).unsqueeze(0)
+        / 255.0
+    )
+
+
+def read_png_rgb8(path: Path) -> torch.Tensor:
+    """8-bit RGB, non-interlaced PNG -> (1, 3, H, W) float32 in [0, 1] (all five row filters)."""
+    raw = path.read_bytes()
+    assert raw[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, idat = 8, b""
+    while pos < len(raw):
+        (length,), kind = struct.unpack(">I", raw[pos : pos + 4]), raw[pos + 4 : pos + 8]
+        body = raw[pos + 8 : pos + 8 + length]
+        if kind == b"IHDR":
+            width, height, depth, color, _, _, interlace = struct.unpack(">IIBBBBB", body)
+            assert (depth, color, interlace) == (8, 2, 0), "only 8-bit RGB non-interlaced PNGs"
+        elif kind == b"IDAT":
+            idat += body
+        pos += 12 + length
+    stride, bpp = 3 * width, 3
+    data = np.frombuffer(zlib.decompress(idat), dtype=np.uint8).reshape(height, stride + 1)
+    rows = np.zeros((height, stride), dtype=np.int32)
+    prior = np.zeros(stride, dtype=np.int32)
+    for y in range(height):
+        kind, line = data[y, 0], data[y, 1:].astype(np.int32)
+        if kind == 0:
+            row = line
+        elif kind == 2:
+            row = (line + prior) & 255
+        elif kind in (1, 3, 4):  # these depend on the reconstructed left neighbour: loop
+            row = np.zeros(stride, dtype=np.int32)
+            for i in range(stride):
+                left = row[i - bpp] if i >= bpp else 0
+                up, up_left = prior[i], (prior[i - bpp] if i >= bpp else 0)
+                if kind == 1:
+                    predictor = left
+                elif kind == 3:
+                    predictor = (left + up) // 2
+                else:
+                    p = left + up - up_left
+                    pa, pb, pc = abs(p - left), abs(p - up), abs(p - up_left)
+                    predictor = left if pa <= pb and pa <= pc else (up if pb <= pc else up_left)
+                row[i] = (line[i] + predictor) & 255
+        else:
+            raise ValueError(f"bad PNG filter {kind}")
+        rows[y], prior = row, row
+    image = torch.from_numpy(rows.astype(np.uint8).reshape(height, width, 3).copy())
+    return image.permute(2, 0, 1).unsqueeze(0) / 255.0
+
+
+PAIRS = {
+    "tiny_pair": (
+        "tiny_pair/00001_img1.ppm",
+        "tiny_pair/00001_img2.ppm",
+        "tiny_pair/00001_flow.flo",
+    ),
+    "flyingchairs": (
+        "flyingchairs/0000000-img0.ppm",
+        "flyingchairs/0000000-img1.ppm",
+        "flyingchairs/0000000-gt.flo",
+    ),
+    "middlebury_rubberwhale": (
+        "middlebury_rubberwhale/frame10.png",
+        "middlebury_rubberwhale/frame11.png",
+        "middlebury_rubberwhale/flow10.flo",
+    ),
+}
+
+
+def read_image(path: Path) -> torch.Tensor:
+    return read_png_rgb8(path) if path.suffix == ".png" else read_ppm(path)
+
+
+@pytest.mark.parametrize("pair", sorted(PAIRS))
+def test_real_flow_reconstructs_first_frame(backend, shared_data, pair):
+    first, second, flow_file = (shared_data / name for name in PAIRS[pair])
+    frame1, frame2, flow = read_image(first), read_image(second), read_flo(flow_file)
+    assert frame1.shape[-2:] == flow.shape[-2:] == frame2.shape[-2:]
+    known = torch.isfinite(flow).all(1, keepdim=True)
+    flow = torch.where(known, flow, 0.0)
+    warped = flowdepth_ops.backward_warp(frame2, flow)
+    valid = known & (flowdepth_ops.backward_warp_mask(flow) > 0)
+    error_warped = ((warped - frame1).abs() * valid).sum() / valid.sum()
+    error_identity = ((frame2 - frame1).abs() * valid).sum() / valid.sum()
+    assert error_warped <= 0.6 * error_identity, (pair, error_warped.item(), error_identity.item())
+    torch.testing.assert_close(warped, grid_sample_warp(frame2, flow), rtol=1e-5, atol=1e-5)
