@@ -177,3 +177,14 @@ def test_same_seed_gives_byte_identical_files(tmp_path):
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
         SyntheticConfig(**kwargs)
+
+
+def test_module_entry_point_writes_a_dataset(tmp_path, capsys):
+    from flowdepth.data.synthetic.__main__ import main
+
+    argv = ["--out", str(tmp_path), "--height", "16", "--width", "48", "--num-sequences", "2"]
+    assert main(argv + ["--frames-per-sequence", "3", "--seed", "5"]) == 0
+    assert "wrote 6 frames" in capsys.readouterr().out
+    config = (tmp_path / "synthetic_config.json").read_text()
+    assert '"seed": 5' in config and '"height": 16' in config
+    assert (tmp_path / "flow/training/image_2/000001_11.png").is_file()

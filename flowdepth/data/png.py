@@ -3,6 +3,8 @@
 Pillow decodes 16-bit RGB PNGs (the KITTI flow ground truth) to 8 bits, so flowdepth reads
 and writes PNGs itself: zlib plus the five PNG row filters.
 
+PPM/PGM live in :mod:`flowdepth.data.ppm` (re-exported here); :func:`read_image` reads both.
+
 Supported: non-interlaced PNGs of colour types gray (1/2/4/8/16 bit), gray+alpha, RGB,
 RGBA (8/16 bit) and palette (1/2/4/8 bit, with ``tRNS`` alpha). Chunk CRCs are checked.
 Adam7-interlaced files raise :class:`DataFormatError`.
@@ -26,6 +28,20 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataFormatError, require_file
+from .ppm import decode_ppm, encode_ppm, read_ppm, write_ppm
+
+__all__ = [
+    "decode_png",
+    "decode_ppm",
+    "encode_png",
+    "encode_ppm",
+    "read_image",
+    "read_png",
+    "read_ppm",
+    "to_rgb8",
+    "write_png",
+    "write_ppm",
+]
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 COMPRESSION_LEVEL = 6
@@ -261,73 +277,6 @@ def encode_png(array: np.ndarray, level: int = COMPRESSION_LEVEL) -> bytes:
 def write_png(path: str | Path, array: np.ndarray, level: int = COMPRESSION_LEVEL) -> None:
     """Write ``array`` (see :func:`encode_png`) to ``path``; parent folders are created."""
     data = encode_png(array, level)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(data)
-
-
-# ----------------------------------------------------------------------------- PPM / PGM
-
-
-def decode_ppm(data: bytes, source: str | Path | None = None) -> np.ndarray:
-    """Decode binary PPM (P6) or PGM (P5) bytes to ``(H, W, 3)`` / ``(H, W)`` uint8/uint16."""
-    magic = data[:2]
-    if magic not in (b"P5", b"P6"):
-        raise DataFormatError(source, f"not a binary PPM/PGM file (magic {magic!r})")
-    fields: list[int] = []
-    pos = 2
-    while len(fields) < 3:
-        while pos < len(data) and data[pos : pos + 1].isspace():
-            pos += 1
-        if pos < len(data) and data[pos : pos + 1] == b"#":
-            newline = data.find(b"\n", pos)
-            pos = len(data) if newline < 0 else newline + 1
-            continue
-        start = pos
-        while pos < len(data) and data[pos : pos + 1].isdigit():
-            pos += 1
-        if start == pos:
-            raise DataFormatError(source, "truncated or malformed PPM header")
-        fields.append(int(data[start:pos]))
-    pos += 1  # exactly one whitespace byte separates the header from the samples
-    width, height, maxval = fields
-    if not 0 < maxval < 65536:
-        raise DataFormatError(source, f"PPM maxval {maxval} outside 1..65535")
-    channels = 3 if magic == b"P6" else 1
-    dtype = np.dtype(np.uint8) if maxval < 256 else np.dtype(">u2")
-    needed = width * height * channels * dtype.itemsize
-    if len(data) - pos < needed:
-        raise DataFormatError(
-            source,
-            f"truncated PPM: {len(data) - pos} of {needed} sample bytes for {width}x{height}",
-        )
-    samples = np.frombuffer(data, dtype, count=width * height * channels, offset=pos)
-    samples = samples.astype(np.uint16 if maxval >= 256 else np.uint8)
-    shape = (height, width, 3) if channels == 3 else (height, width)
-    return samples.reshape(shape)
-
-
-def read_ppm(path: str | Path) -> np.ndarray:
-    """Read a binary PPM (P6, ``(H, W, 3)``) or PGM (P5, ``(H, W)``), uint8 or uint16."""
-    path = require_file(path)
-    return decode_ppm(path.read_bytes(), path)
-
-
-def encode_ppm(array: np.ndarray) -> bytes:
-    """``(H, W)`` -> P5, ``(H, W, 3)`` -> P6; uint8 (maxval 255) or uint16 (maxval 65535)."""
-    array = _check_image_array(array)
-    if array.ndim == 3 and array.shape[2] != 3:
-        raise ValueError(f"PPM needs (H, W) or (H, W, 3), got {array.shape}")
-    magic = b"P6" if array.ndim == 3 else b"P5"
-    maxval = 65535 if array.dtype == np.uint16 else 255
-    header = b"%s\n%d %d\n%d\n" % (magic, array.shape[1], array.shape[0], maxval)
-    samples = array.astype(">u2") if array.dtype == np.uint16 else array
-    return header + np.ascontiguousarray(samples).tobytes()
-
-
-def write_ppm(path: str | Path, array: np.ndarray) -> None:
-    """Write ``array`` (see :func:`encode_ppm`) to ``path``; parent folders are created."""
-    data = encode_ppm(array)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(data)
