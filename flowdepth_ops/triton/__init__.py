@@ -5,6 +5,11 @@ registrations (namespace ``flowdepth_ops_triton``) load on the first call of an 
 functions have the signatures of ``flowdepth_ops.reference`` and expect inputs the dispatcher
 has already validated (4-D, same device and dtype); non-contiguous inputs are made contiguous.
 Every backward is deterministic (gathers and per-pixel reductions, no atomics).
+
+Modules: ``_correlation_kernels`` / ``_correlation`` (plain and fused dual-head cost volume),
+``_warp_kernels`` / ``_warp`` (backward warp, its mask), ``_dual_head`` (Ψ = M ⊗ Φ),
+``_runtime`` (launch, autotune configs, interpreter switch), ``_aot_check`` (compiles every
+kernel variant for a CUDA target without a GPU: ``python -m flowdepth_ops.triton._aot_check``).
 """
 
 from __future__ import annotations
