@@ -35,3 +35,67 @@ def test_every_kernel_variant_compiles_for_sm90():
     assert len(compiled) >= 70, done.stdout[-2000:]
     # No variant may spill to local memory at these block sizes.
     assert all("local 0" in line for line in compiled), "\n".join(compiled)
+
+
+_TRACE_SCRIPT = r"""
+import re
+import torch
+from functorch.compile import aot_function
+from torch._subclasses.fake_tensor import FakeTensorMode
+
+import flowdepth_ops.triton as T
+from flowdepth_ops.triton import _correlation as C, _dual_head as Dh, _warp as Wp
+
+
+class Captured(Exception):
+    pass
+
+
+def fn(a, b, m, flow):
+    w = T.backward_warp(b, flow, "border") * T.backward_warp_mask(flow)
+    c = T.correlation(a, w, 4)
+    d = T.dual_head_correlation(a, m, w, m, 2, 2)
+    p = T.dual_head_product(a, m)
+    g1 = C.correlation_backward_op(c, a, w, 4, 1)
+    g2 = C.dual_head_correlation_backward_op(d, a, m, w, m, 2, 2)
+    g3 = Wp.backward_warp_backward_op(w, b, flow, "zeros")
+    g4 = Dh.dual_head_product_backward_op(p, a, m)
+    return c, d, p, *g1, *g2, *g3, *g4
+
+
+def capture(gm, _):
+    raise Captured(gm.code)
+
+
+mode = FakeTensorMode()
+with mode:
+    a, b = (torch.empty(2, 3, 4, 5, device="cuda") for _ in range(2))
+    m, flow = (torch.empty(2, 2, 4, 5, device="cuda") for _ in range(2))
+    try:
+        aot_function(fn, fw_compiler=capture)(a, b, m, flow)
+    except Captured as done:
+        code = str(done)
+print("launches", len(re.findall(r"triton_kernel_wrapper_functional\(", code)))
+print("opaque", len(re.findall(r"flowdepth_ops_triton", code)))
+print("sort", "torch.ops.aten.sort" in code)
+"""
+
+
+@pytest.mark.triton
+def test_gpu_registration_traces_to_kernel_launches():
+    """On a GPU the ops are ``triton_op``s: AOT tracing (what torch.compile does) on fake CUDA
+    tensors must decompose them into the kernel launches (no opaque op left), which checks the
+    launch plumbing (grids, constexpr arguments, autotuned kernels) without a GPU."""
+    environment = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    done = subprocess.run(
+        [sys.executable, "-c", _TRACE_SCRIPT],
+        capture_output=True,
+        text=True,
+        env=environment,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    lines = dict(line.split(" ", 1) for line in done.stdout.splitlines() if " " in line)
+    # Forwards: warp, mask, correlation, dual-head correlation, product (5); backwards:
+    # correlation 2, dual-head 1 + 4, warp 3 (corners, grad_x, grad_flow), product 2 (12).
+    assert lines == {"launches": "17", "opaque": "0", "sort": "True"}, done.stdout
