@@ -54,9 +54,13 @@ def _run_train(args: argparse.Namespace) -> None:
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="depth (Eigen) and flow (KITTI devkit) metrics of a checkpoint")
+    p = sub.add_parser(
+        "evaluate", help="depth (Eigen) and flow (KITTI devkit) metrics of a checkpoint"
+    )
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", required=True, help="dataset root written by `flowdepth generate` or KITTI")
+    p.add_argument(
+        "--data", required=True, help="dataset root written by `flowdepth generate` or KITTI"
+    )
     p.add_argument("--out", default=None, help="folder for metrics.json / metrics.md")
     p.add_argument("--no-median-scaling", action="store_true")
     p.add_argument("--max-images", type=int, default=None)
@@ -101,7 +105,9 @@ def _run_params(args: argparse.Namespace) -> None:
 
 
 def _add_ablation(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("ablation", help="train and evaluate variants I-VI with one budget (Table I)")
+    p = sub.add_parser(
+        "ablation", help="train and evaluate variants I-VI with one budget (Table I)"
+    )
     p.add_argument("--out", default="ablation_output")
     p.add_argument("--quick", action="store_true", help="a few minutes instead of ~45")
     p.add_argument("--variants", default="I,II,III,IV,V,VI")
@@ -155,7 +161,8 @@ SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="flowdepth", description="Joint monocular depth and optical flow (D2F/F2D/dual-head/EMA)."
+        prog="flowdepth",
+        description="Joint monocular depth and optical flow (D2F/F2D/dual-head/EMA).",
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -1,0 +1,1 @@
+"""End-to-end programs behind the CLI: generate, evaluate, predict, demo, ablation, benchmark."""
