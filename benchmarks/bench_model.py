@@ -24,6 +24,8 @@ from flowdepth.models import FlowDepthNet, ModelConfig
 THREADS = 2
 SIZES = {"192x640": (192, 640), "320x1024": (320, 1024)}
 VARIANTS = ("I", "V", "VI")
+# channels_last lets oneDNN skip layout reorders around every conv (DESIGN §7: 1.2-1.9x)
+LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last": torch.channels_last}
 # Table I, GPU, 1024x320 (variant I has no FPS in the paper; III/IV are 11.9)
 PAPER_FPS = {"II": 12.8, "III": 11.9, "IV": 11.9, "V": 8.1, "VI": 7.7}
 OP_NAMES = ("correlation", "dual_head_correlation", "dual_head_product", "backward_warp",
@@ -74,14 +76,20 @@ def ops_share(model: FlowDepthNet, images) -> tuple[float, dict[str, float]]:
     return sum(totals.values()) / total, {k: round(v / total, 4) for k, v in totals.items()}
 
 
+@pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("size", list(SIZES))
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_inference_fps(benchmark, variant, size):
+def test_inference_fps(benchmark, variant, size, layout):
     height, width = SIZES[size]
     torch.manual_seed(0)
-    model = FlowDepthNet(ModelConfig.variant(variant)).eval()
+    model = FlowDepthNet(ModelConfig.variant(variant)).eval().to(memory_format=LAYOUTS[layout])
     generator = torch.Generator().manual_seed(0)
-    images = tuple(torch.rand(1, 3, height, width, generator=generator) for _ in range(2))
+    images = tuple(
+        torch.rand(1, 3, height, width, generator=generator).contiguous(
+            memory_format=LAYOUTS[layout]
+        )
+        for _ in range(2)
+    )
 
     def run():
         with torch.inference_mode():
@@ -97,6 +105,7 @@ def test_inference_fps(benchmark, variant, size):
         {
             "variant": variant,
             "size": size,
+            "layout": layout,
             "fps": round(fps, 3),
             "best_fps": round(best_fps, 3),
             "paper_gpu_fps": PAPER_FPS.get(variant),
@@ -109,7 +118,7 @@ def test_inference_fps(benchmark, variant, size):
         }
     )
     print(
-        f"\nvariant {variant} {size}: {fps:.2f} FPS (best round {best_fps:.2f}) on CPU "
+        f"\nvariant {variant} {size} {layout}: {fps:.2f} FPS (best round {best_fps:.2f}) on CPU "
         f"({THREADS} threads), "
         f"flowdepth_ops {100 * share:.1f}% of forward; paper GPU: {PAPER_FPS.get(variant, '-')}"
     )

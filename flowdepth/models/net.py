@@ -92,6 +92,8 @@ class ModelConfig:
         )
 
     def __post_init__(self):
+        # configs read from JSON/YAML carry lists; keep the dataclass hashable and comparable
+        object.__setattr__(self, "fused_channels", tuple(self.fused_channels))
         if not self.shared_encoder and (self.d2f or self.f2d or self.ema or self.dual_head):
             raise ValueError(
                 "shared_encoder=False is the separate baseline (variant I); it has no "
