@@ -293,6 +293,30 @@ def test_predict_matches_forward_in_eval(models, variant):
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("variant", ["I", "VI"])
+def test_fresh_network_has_no_denormal_activations(models, variant):
+    """Denormal floats slow CPU convolutions 10-20x; the initialisation must not produce them."""
+    model = models[variant].eval()
+    tiny = torch.finfo(torch.float32).tiny
+    counts = {"denormal": 0, "values": 0}
+
+    def count(_module, _inputs, output):
+        counts["denormal"] += int(((output != 0) & (output.abs() < tiny)).sum())
+        counts["values"] += output.numel()
+
+    convs = [
+        m for m in model.modules() if isinstance(m, torch.nn.Conv2d | torch.nn.ConvTranspose2d)
+    ]
+    handles = [conv.register_forward_hook(count) for conv in convs]
+    try:
+        with torch.no_grad():
+            model(*image_pair(1, 64, 64), backward=True)
+    finally:
+        for handle in handles:
+            handle.remove()
+    assert counts["values"] > 0 and counts["denormal"] == 0
+
+
 def test_rejects_bad_images(models):
     model = models["II"]
     with pytest.raises(ValueError, match="multiples of 32"):
