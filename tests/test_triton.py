@@ -299,6 +299,35 @@ def test_compile_fullgraph_forward_and_backward(backend):
         torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=str)
+def test_half_precision_keeps_dtype_and_accumulates_in_float32(backend, dtype):
+    """Half inputs give half outputs whose error is the final rounding only: compare with the
+    float32 reference evaluated on the same (already rounded) inputs."""
+    torch.manual_seed(16)
+    tol = (
+        {"atol": 2e-3, "rtol": 2e-3} if dtype == torch.float16 else {"atol": 1.6e-2, "rtol": 1.6e-2}
+    )
+    f1, f2 = (torch.randn(1, 48, 3, 5).to(dtype).to(DEVICE) for _ in range(2))
+    flow = (torch.randn(1, 2, 3, 5) * 2).to(dtype).to(DEVICE)
+    masks = torch.rand(1, 2, 3, 5).to(dtype).to(DEVICE)
+    cases = [
+        (backend.correlation(f1, f2, 1), reference.correlation(f1.float(), f2.float(), 1)),
+        (backend.backward_warp(f1, flow), reference.backward_warp(f1.float(), flow.float())),
+        (
+            backend.dual_head_product(f1, masks),
+            reference.dual_head_product(f1.float(), masks.float()),
+        ),
+    ]
+    for got, want in cases:
+        assert got.dtype == dtype
+        torch.testing.assert_close(got.float(), want, **tol)
+    # The mask decides on the exact sum x + u (as the warp samples it), not a half-rounded one.
+    large = (torch.randn(2, 2, 4, 6) * 8).to(dtype).to(DEVICE)
+    mask = backend.backward_warp_mask(large)
+    assert mask.dtype == dtype
+    torch.testing.assert_close(mask.float(), reference.backward_warp_mask(large.float()))
+
+
 def test_public_api_runs_triton_when_forced(backend, monkeypatch):
     """``FLOWDEPTH_OPS_BACKEND=triton`` routes the public ops to these kernels."""
     import flowdepth_ops

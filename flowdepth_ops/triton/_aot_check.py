@@ -123,14 +123,14 @@ def _variants(quick: bool):
             warp.warp_mask_kernel,
             dict.fromkeys(("flow", "mask"), dtype),
             scalars(("H", "W"), one),
-            {"BLOCK_P": 256},
+            {"ACC": acc(dtype), "BLOCK_P": 256},
         )
         yield (
             f"dual_head_product {tag}",
             dual.dual_head_product_kernel,
             dict.fromkeys(("features", "masks", "out"), dtype),
             scalars(("C", "K", "hw"), one),
-            {"BLOCK_P": 256},
+            {"ACC": acc(dtype), "BLOCK_P": 256},
         )
         for for_masks in (False, True):
             yield (

@@ -18,16 +18,21 @@ _BLOCK_P = 256
 
 
 @triton.jit
-def dual_head_product_kernel(features, masks, out, C, K, hw, BLOCK_P: tl.constexpr):
-    """out[b, k*C + c, p] = masks[b, k, p] * features[b, c, p]; grid (pixel blocks, K*C, B)."""
+def dual_head_product_kernel(
+    features, masks, out, C, K, hw, ACC: tl.constexpr, BLOCK_P: tl.constexpr
+):
+    """out[b, k*C + c, p] = masks[b, k, p] * features[b, c, p]; grid (pixel blocks, K*C, B).
+
+    The product is formed in ACC (then rounded once, as a native half multiply would be):
+    triton 3.9's interpreter computes bfloat16 arithmetic on the raw bits."""
     b = tl.program_id(2).to(tl.int64)
     kc = tl.program_id(1)
     k = kc // C
     c = kc % C
     ps = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     ok = ps < hw
-    f = tl.load(features + (b * C + c) * hw + ps, mask=ok, other=0.0)
-    m = tl.load(masks + (b * K + k) * hw + ps, mask=ok, other=0.0)
+    f = tl.load(features + (b * C + c) * hw + ps, mask=ok, other=0.0).to(ACC)
+    m = tl.load(masks + (b * K + k) * hw + ps, mask=ok, other=0.0).to(ACC)
     tl.store(out + (b * K * C + kc) * hw + ps, (m * f).to(out.dtype.element_ty), mask=ok)
 
 
@@ -83,6 +88,7 @@ def dual_head_product_op(features: torch.Tensor, masks: torch.Tensor) -> torch.T
         channels,
         heads,
         hw,
+        ACC=accumulator_dtype(features.dtype),
         BLOCK_P=_BLOCK_P,
     )
     return out

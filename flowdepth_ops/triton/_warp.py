@@ -170,6 +170,7 @@ def backward_warp_mask_op(flow: torch.Tensor) -> torch.Tensor:
         mask,
         height,
         width,
+        ACC=accumulator_dtype(flow.dtype),
         BLOCK_P=_MASK_BLOCK_P,
     )
     return mask

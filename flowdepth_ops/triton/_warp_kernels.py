@@ -227,16 +227,21 @@ def warp_grad_x_kernel(
 
 
 @triton.jit
-def warp_mask_kernel(flow, mask, H, W, BLOCK_P: tl.constexpr):
-    """mask[b, 0, p] = 1 where 0 <= px + u <= W - 1 and 0 <= py + v <= H - 1, else 0."""
+def warp_mask_kernel(flow, mask, H, W, ACC: tl.constexpr, BLOCK_P: tl.constexpr):
+    """mask[b, 0, p] = 1 where 0 <= px + u <= W - 1 and 0 <= py + v <= H - 1, else 0.
+
+    The sum is formed in ACC, as the warp forms its sample point: for float32/float64 flows
+    this is the reference's arithmetic; for a half flow the decision uses the exact sum, where
+    the reference rounds it to half first (they can differ within half an ulp of the border)."""
     b = tl.program_id(1).to(tl.int64)
     hw = H * W
     ps = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     p_ok = ps < hw
     u = tl.load(flow + b * 2 * hw + ps, mask=p_ok, other=0.0)
     v = tl.load(flow + b * 2 * hw + hw + ps, mask=p_ok, other=0.0)
-    # Same arithmetic as the reference: pixel index plus flow in the flow's own dtype.
-    sx = (ps % W).to(u.dtype) + u
-    sy = (ps // W).to(v.dtype) + v
+    sx = (ps % W).to(ACC) + u.to(ACC)
+    sy = (ps // W).to(ACC) + v.to(ACC)
     inside = (sx >= 0) & (sx <= W - 1) & (sy >= 0) & (sy <= H - 1)
-    tl.store(mask + b * hw + ps, inside.to(mask.dtype.element_ty), mask=p_ok)
+    # Through float32: the interpreter casts a boolean straight to bfloat16 wrongly.
+    value = tl.where(inside, 1.0, 0.0).to(mask.dtype.element_ty)
+    tl.store(mask + b * hw + ps, value, mask=p_ok)
