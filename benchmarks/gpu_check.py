@@ -161,7 +161,8 @@ def op_rows(
 
 
 def network_rows(device: str, size: tuple[int, int], measure) -> list[dict]:
-    """Inference FPS of FlowDepthNet (variant VI) with the triton and the reference backend."""
+    """Inference FPS of FlowDepthNet (variant VI) with the triton and the reference backend;
+    ``max_err`` compares the finest flow of the two (random weights, so only plumbing)."""
     import torch
 
     try:
@@ -174,11 +175,12 @@ def network_rows(device: str, size: tuple[int, int], measure) -> list[dict]:
     net = FlowDepthNet().to(device).eval()
     frames = [torch.rand(1, 3, height, width, device=device) for _ in range(2)]
     rows, previous = [], os.environ.get("FLOWDEPTH_OPS_BACKEND")
-    timings = {}
+    timings, flows = {}, {}
     try:
         for backend in ("triton", "reference"):
             os.environ["FLOWDEPTH_OPS_BACKEND"] = backend
             with torch.inference_mode():
+                flows[backend] = net.predict(*frames).flow[0]
                 timings[backend] = measure(lambda: net.predict(*frames))
     finally:
         if previous is None:
@@ -193,7 +195,7 @@ def network_rows(device: str, size: tuple[int, int], measure) -> list[dict]:
             "reference_ms": timings["reference"],
             "gflops": None,
             "gbs": None,
-            "max_err": None,
+            "max_err": (flows["triton"] - flows["reference"]).abs().max().item(),
         }
     )
     return rows
@@ -259,7 +261,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = op_rows(fast, reference, levels, batch, device, measure, 1 if args.dry_run else 4)
     if not args.no_network and (args.network or not args.dry_run):
         size = (64, 64) if args.dry_run else (320, 1024)
-        rows += network_rows(device, size, measure)
+        try:
+            rows += network_rows(device, size, measure)
+        except Exception as error:  # the op table must still print
+            print(f"network FPS failed: {type(error).__name__}: {error}")
     print_table(rows, peak_bandwidth(device, args.peak_gbs))
     elapsed = time.perf_counter() - started
     print(f"gpu tests: {tests_state}; total {elapsed:.0f} s")
