@@ -1,0 +1,166 @@
+"""``flowdepth demo``: synthetic data -> 3-stage training of variant VI -> evaluation -> PNGs.
+
+Everything runs on the built-in synthetic scenes, so the command needs no download. The
+defaults are sized for a 2-core laptop CPU (a few minutes); ``steps`` scales the training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from ..data.kitti import KittiFlowDataset
+from ..data.synthetic import SyntheticConfig, generate_dataset
+from ..evaluate import format_table, write_json
+from ..viz import prediction_panel, save_png
+from .evaluation import _network_input, evaluate_model, find_dataset_roots
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Sizes of the demo run; the defaults fit a few minutes on 2 CPU cores."""
+
+    height: int = 64
+    width: int = 192
+    sequences: int = 4
+    frames_per_sequence: int = 24
+    batch_size: int = 4
+    steps: tuple[int, int, int] = (150, 150, 50)  # depth, flow, f2d stages
+    learning_rates: tuple[float, float, float] = (1e-4 * 5, 1e-4 * 5, 1e-5 * 5)
+    variant: str = "VI"
+    seed: int = 0
+    panels: int = 3
+
+
+def _train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads: int | None):
+    from ..train import StageConfig, TrainConfig
+    from ..train.config import DataConfig
+
+    names = ("depth", "flow", "f2d")
+    stages = [
+        StageConfig(name, epochs=10_000, lr=lr, max_steps=steps)
+        for name, steps, lr in zip(names, settings.steps, settings.learning_rates, strict=True)
+    ]
+    return TrainConfig(
+        variant=settings.variant,
+        data=DataConfig(
+            root=str(raw_root),
+            height=settings.height,
+            width=settings.width,
+            generate_if_missing=False,
+        ),
+        stages=stages,
+        batch_size=settings.batch_size,
+        seed=settings.seed,
+        threads=threads,
+        output_dir=str(run_dir),
+        log_every=10,
+    )
+
+
+def _write_panels(model, flow_root: Path, settings: DemoSettings, out_dir: Path) -> list[Path]:
+    """Image | disparity | flow | GT flow | error | masks for the first test pairs."""
+    dataset = KittiFlowDataset(flow_root)
+    paths = []
+    model.eval()
+    for index in range(min(settings.panels, len(dataset))):
+        item = dataset[index]
+        image1 = _network_input(item["image1"][None], settings.height, settings.width)
+        image2 = _network_input(item["image2"][None], settings.height, settings.width)
+        gt_height, gt_width = item["image1"].shape[-2:]
+        with torch.inference_mode():
+            out = model(image1, image2)
+        from ..evaluate import resize_flow
+
+        flow = resize_flow(out.flow[0][0].float(), gt_height, gt_width)
+        disp = torch.nn.functional.interpolate(
+            out.disp_t[0], size=(gt_height, gt_width), mode="bilinear", align_corners=False
+        )[0, 0]
+        masks = None if out.masks_t is None else out.masks_t[0][0]
+        panel = prediction_panel(
+            item["image1"], disp, flow, item["flow_occ"], item["valid_occ"][0].numpy(), masks=masks
+        )
+        path = out_dir / f"panel_{item['name']}.png"
+        save_png(path, panel)
+        paths.append(path)
+    return paths
+
+
+def run_demo(
+    out_dir: str | Path = "demo_output",
+    *,
+    steps: int | None = None,
+    threads: int | None = None,
+    settings: DemoSettings | None = None,
+) -> dict:
+    """Run the whole pipeline into ``out_dir``; returns the before/after metric rows."""
+    from ..train.trainer import Trainer
+
+    settings = settings or DemoSettings()
+    if steps is not None:
+        settings = dataclasses.replace(settings, steps=(steps, steps, max(1, steps // 3)))
+    if threads is not None:
+        torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+
+    data_dir = out / "data"
+    synthetic = SyntheticConfig(
+        height=settings.height,
+        width=settings.width,
+        num_sequences=settings.sequences,
+        frames_per_sequence=settings.frames_per_sequence,
+        seed=settings.seed,
+    )
+    marker = data_dir / "synthetic_config.json"
+    if marker.is_file() and json.loads(marker.read_text()) == synthetic.to_dict():
+        print(f"[1/4] using the synthetic data already in {data_dir}")
+    else:
+        print(f"[1/4] rendering synthetic driving scenes into {data_dir} ...")
+        summary = generate_dataset(data_dir, synthetic)
+        print(
+            f"      {summary.num_frames} frames, {summary.num_flow_pairs} flow pairs at "
+            f"{summary.height}x{summary.width} in {summary.seconds:.1f} s"
+        )
+    roots = find_dataset_roots(data_dir)
+
+    config = _train_config(settings, roots.raw, out / "run", threads)
+    trainer = Trainer(config)
+    print(f"[2/4] evaluating the untrained variant {settings.variant} network ...")
+    before = evaluate_model(trainer.model, data_dir, settings.height, settings.width)
+    print(f"[3/4] training stages depth -> flow -> f2d for {sum(settings.steps)} steps ...")
+    result = trainer.fit()
+    print("[4/4] evaluating the trained network and drawing panels ...")
+    after = evaluate_model(trainer.model, data_dir, settings.height, settings.width)
+
+    rows = [
+        {"model": settings.variant, "description": "untrained", **before},
+        {"model": settings.variant, "description": f"trained {result.global_step} steps", **after},
+    ]
+    table = format_table(rows)
+    (out / "metrics.md").write_text(table + "\n")
+    write_json(
+        out / "metrics.json",
+        {"before": before, "after": after, "settings": dataclasses.asdict(settings)},
+    )
+    panels = _write_panels(trainer.model, roots.flow, settings, out)
+    minutes = (time.perf_counter() - started) / 60
+    print()
+    print(table)
+    print()
+    print(f"demo finished in {minutes:.1f} min; outputs in {out}/:")
+    print("  metrics.md, metrics.json    before vs after training")
+    print(
+        f"  {', '.join(p.name for p in panels)}    image | disparity | flow | GT flow | error | masks"
+    )
+    print(
+        f"  {result.checkpoint}    checkpoint (flowdepth evaluate --checkpoint ... --data {data_dir})"
+    )
+    return {"before": before, "after": after, "checkpoint": str(result.checkpoint)}
