@@ -25,7 +25,7 @@ def _flag(name: str) -> bool:
 
 def _extension() -> CppExtension:
     debug = _flag("FLOWDEPTH_OPS_DEBUG")
-    compile_args = ["-fopenmp", "-std=c++17"]
+    compile_args = ["-fopenmp"]
     compile_args += ["-O0", "-g", "-UNDEBUG"] if debug else ["-O3", "-DNDEBUG"]
     if _flag("FLOWDEPTH_OPS_NATIVE"):
         compile_args.append("-march=native")

@@ -24,9 +24,13 @@ BACKENDS_ON_CPU = ("cpp", "reference")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_python(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
+def run_python(
+    code: str, timeout: float = 120, env: dict | None = None
+) -> subprocess.CompletedProcess:
     """Runs ``code`` in a fresh interpreter from the repository root (a crash cannot hurt us)."""
-    env = {"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "2"}
+    base = {"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "2"}
+    base["HOME"] = os.environ.get("HOME", str(REPO_ROOT))
+    env = {**base, **(env or {})}
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code)],
         cwd=REPO_ROOT,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import pytest
 import torch
 from ops_samples import (
@@ -81,6 +83,24 @@ def test_fallback_without_extension_warns_once_and_never_imports_triton():
         assert "triton" not in sys.modules, "triton imported on a CPU-only path"
         print("ok")
         """
+    )
+    assert result.returncode == 0 and "ok" in result.stdout, result.stderr
+
+
+@pytest.mark.triton
+@pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton is not installed")
+def test_forced_triton_backend_runs_under_the_interpreter():
+    result = run_python(
+        """
+        import os, sys, torch, flowdepth_ops
+        from flowdepth_ops import reference
+        f1, f2 = torch.randn(1, 2, 3, 4), torch.randn(1, 2, 3, 4)
+        out = flowdepth_ops.correlation(f1, f2, 1)
+        torch.testing.assert_close(out, reference.correlation(f1, f2, 1))
+        assert "flowdepth_ops.triton" in sys.modules
+        print("ok")
+        """,
+        env={"FLOWDEPTH_OPS_BACKEND": "triton", "TRITON_INTERPRET": "1"},
     )
     assert result.returncode == 0 and "ok" in result.stdout, result.stderr
 

@@ -53,6 +53,28 @@ void fill_padded_row(scalar_t* padded, const scalar_t* row, const CorrelationGeo
   if (row != nullptr) std::copy(row, row + g.width, padded + g.reach());
 }
 
+// dst[x] += sum_j term(j, x) for x in [0, W), j in [0, D): x in chunks of kLanes held in
+// registers across the D terms (one load/store of dst per chunk instead of per term).
+constexpr int64_t kLanes = 16;
+
+template <typename scalar_t, typename Term>
+inline void accumulate_displacements(scalar_t* dst, int64_t W, int64_t D, const Term& term) {
+  int64_t x0 = 0;
+  for (; x0 + kLanes <= W; x0 += kLanes) {
+    scalar_t sum[kLanes];
+    for (int64_t k = 0; k < kLanes; ++k) sum[k] = dst[x0 + k];
+    for (int64_t j = 0; j < D; ++j) {
+      for (int64_t k = 0; k < kLanes; ++k) sum[k] += term(j, x0 + k);
+    }
+    for (int64_t k = 0; k < kLanes; ++k) dst[x0 + k] = sum[k];
+  }
+  for (int64_t x = x0; x < W; ++x) {
+    scalar_t sum = dst[x];
+    for (int64_t j = 0; j < D; ++j) sum += term(j, x);
+    dst[x] = sum;
+  }
+}
+
 template <typename scalar_t>
 void correlation_forward_kernel(const scalar_t* f1, const scalar_t* f2, scalar_t* out,
                                 const CorrelationGeometry& g) {
@@ -131,12 +153,10 @@ void correlation_grad_f1_kernel(const scalar_t* grad, const scalar_t* f2, scalar
         const bool inside = y2 >= 0 && y2 < H;
         for (int64_t c = 0; c < C; ++c) {
           fill_padded_row(padded.data(), inside ? f2b + c * g.plane() + y2 * W : nullptr, g);
-          scalar_t* __restrict__ dst = gf1b + c * g.plane();
-          for (int64_t j = 0; j < D; ++j) {
-            const scalar_t* gij = gb + (i * D + j) * g.plane();
-            const scalar_t* s = padded.data() + g.column_offset(j);
-            for (int64_t x = 0; x < W; ++x) dst[x] += gij[x] * s[x];
-          }
+          scalar_t* dst = gf1b + c * g.plane();
+          accumulate_displacements(dst, W, D, [&](int64_t j, int64_t x) {
+            return gb[(i * D + j) * g.plane() + x] * padded[g.column_offset(j) + x];
+          });
         }
       }
       for (int64_t c = 0; c < C; ++c) {
@@ -173,14 +193,12 @@ void correlation_grad_f2_kernel(const scalar_t* grad, const scalar_t* f1, scalar
         }
         for (int64_t c = 0; c < C; ++c) {
           fill_padded_row(f1_row.data(), f1b + c * g.plane() + y * W, g);
-          scalar_t* __restrict__ dst = gf2b + c * g.plane();
-          for (int64_t j = 0; j < D; ++j) {
-            // x = x2 - dx_j, stored at padded index R + x = x2 + (2R - column_offset(j)).
-            const int64_t shift = 2 * R - g.column_offset(j);
-            const scalar_t* gr = grad_rows.data() + j * PW + shift;
-            const scalar_t* fr = f1_row.data() + shift;
-            for (int64_t x2 = 0; x2 < W; ++x2) dst[x2] += gr[x2] * fr[x2];
-          }
+          scalar_t* dst = gf2b + c * g.plane();
+          // x = x2 - dx_j sits at padded index R + x = x2 + (2R - column_offset(j)).
+          accumulate_displacements(dst, W, D, [&](int64_t j, int64_t x2) {
+            const int64_t p = x2 + 2 * R - g.column_offset(j);
+            return grad_rows[j * PW + p] * f1_row[p];
+          });
         }
       }
       for (int64_t c = 0; c < C; ++c) {
