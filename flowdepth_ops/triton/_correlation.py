@@ -5,8 +5,9 @@ Ops (namespace ``flowdepth_ops_triton``):
   correlation_backward(grad, f1, f2, max_displacement, dilation_patch) -> (grad_f1, grad_f2)
   dual_head_correlation(f1, m1, f2, m2, max_displacement, dilation_patch) -> (B, D*D, H, W)
   dual_head_correlation_backward(grad, f1, m1, f2, m2, ...) -> (grad_f1, grad_m1, grad_f2, grad_m2)
-Both backwards are gathers: every output element is written by exactly one program, so they
-are deterministic.
+Both backwards are gathers: every output element is written by exactly one program and summed
+over displacements in a fixed order, so they are deterministic, whatever config the
+autotuner picks (block sizes only partition the outputs).
 """
 
 from __future__ import annotations

@@ -10,7 +10,8 @@ source pixels). Instead of atomics (whose float summation order varies run to ru
 computed as a gather: a kernel lists each target's four (source, weight) entries, a stable
 ``torch.sort`` groups them by source pixel, ``searchsorted`` gives each source pixel its range,
 and a second kernel sums each range in that fixed order. Result: bitwise reproducible, at the
-cost of one sort of 4*B*H*W int64 keys.
+cost of one sort of 4*B*H*W int64 keys. grad_flow is a per-pixel sum over channels in order
+0..C-1 inside one thread, so it is also independent of the autotuned config.
 """
 
 from __future__ import annotations

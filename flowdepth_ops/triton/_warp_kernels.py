@@ -103,7 +103,20 @@ def warp_forward_kernel(
     tl.store(out + at, value.to(out.dtype.element_ty), mask=cm & p_ok[None, :])
 
 
-@triton.autotune(configs=_PIXEL_CONFIGS, key=["C", "H", "W"])
+# grad_flow reduces over channels one at a time in each thread, so its result does not depend
+# on which config the autotuner picks (a tl.sum across a channel block would: its association
+# order follows BLOCK_C and the layout). Only pixels per program and warps are tuned.
+_GRAD_FLOW_CONFIGS = autotune_configs(
+    [
+        {"BLOCK_P": 128, "num_warps": 4},
+        {"BLOCK_P": 256, "num_warps": 4},
+        {"BLOCK_P": 512, "num_warps": 8},
+    ],
+    interpreter_config={"BLOCK_P": 64, "num_warps": 1},
+)
+
+
+@triton.autotune(configs=_GRAD_FLOW_CONFIGS, key=["C", "H", "W"])
 @triton.jit
 def warp_grad_flow_kernel(
     grad_out,
@@ -116,42 +129,37 @@ def warp_grad_flow_kernel(
     BORDER: tl.constexpr,
     ACC: tl.constexpr,
     BLOCK_P: tl.constexpr,
-    BLOCK_C: tl.constexpr,
 ):
-    """grad_flow[b, :, p] = sum_c grad_out[b,c,p] * d(sample)/d(sx, sy); a per-pixel reduction
-    over channels (deterministic). grid (pixel blocks, 1, B)."""
+    """grad_flow[b, :, p] = sum_c grad_out[b,c,p] * d(sample)/d(sx, sy), summed over c in
+    order 0..C-1 (deterministic, config-independent). grid (pixel blocks, 1, B)."""
     b = tl.program_id(2).to(tl.int64)
     hw = H * W
     ps = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     p_ok = ps < hw
     sx, sy, clip_x, clip_y = _sample_point(flow, b, ps, p_ok, H, W, BORDER, ACC)
     x0, x1, y0, y1, wx0, wx1, wy0, wy1, ok_x0, ok_x1, ok_y0, ok_y1 = _corners(sx, sy, p_ok, H, W)
-    grad_x_acc = tl.zeros([BLOCK_C, BLOCK_P], dtype=ACC)
-    grad_y_acc = tl.zeros([BLOCK_C, BLOCK_P], dtype=ACC)
-    for c0 in range(0, C, BLOCK_C):
-        cs = c0 + tl.arange(0, BLOCK_C)
-        cm = (cs < C)[:, None]
-        plane = x + b * C * hw + cs[:, None] * hw
-        v00 = tl.load(plane + (y0 * W + x0)[None, :], mask=cm & (ok_y0 & ok_x0)[None, :], other=0.0)
-        v01 = tl.load(plane + (y0 * W + x1)[None, :], mask=cm & (ok_y0 & ok_x1)[None, :], other=0.0)
-        v10 = tl.load(plane + (y1 * W + x0)[None, :], mask=cm & (ok_y1 & ok_x0)[None, :], other=0.0)
-        v11 = tl.load(plane + (y1 * W + x1)[None, :], mask=cm & (ok_y1 & ok_x1)[None, :], other=0.0)
-        v00 = v00.to(ACC)
-        v01 = v01.to(ACC)
-        v10 = v10.to(ACC)
-        v11 = v11.to(ACC)
-        g = tl.load(
-            grad_out + b * C * hw + cs[:, None] * hw + ps[None, :],
-            mask=cm & p_ok[None, :],
-            other=0.0,
-        ).to(ACC)
-        grad_x_acc += g * ((v01 - v00) * wy0[None, :] + (v11 - v10) * wy1[None, :])
-        grad_y_acc += g * ((v10 - v00) * wx0[None, :] + (v11 - v01) * wx1[None, :])
+    at00 = y0 * W + x0
+    at01 = y0 * W + x1
+    at10 = y1 * W + x0
+    at11 = y1 * W + x1
+    ok00 = ok_y0 & ok_x0
+    ok01 = ok_y0 & ok_x1
+    ok10 = ok_y1 & ok_x0
+    ok11 = ok_y1 & ok_x1
+    grad_sx = tl.zeros([BLOCK_P], dtype=ACC)
+    grad_sy = tl.zeros([BLOCK_P], dtype=ACC)
+    for c in range(C):
+        plane = x + (b * C + c) * hw
+        v00 = tl.load(plane + at00, mask=ok00, other=0.0).to(ACC)
+        v01 = tl.load(plane + at01, mask=ok01, other=0.0).to(ACC)
+        v10 = tl.load(plane + at10, mask=ok10, other=0.0).to(ACC)
+        v11 = tl.load(plane + at11, mask=ok11, other=0.0).to(ACC)
+        g = tl.load(grad_out + (b * C + c) * hw + ps, mask=p_ok, other=0.0).to(ACC)
+        grad_sx += g * ((v01 - v00) * wy0 + (v11 - v10) * wy1)
+        grad_sy += g * ((v10 - v00) * wx0 + (v11 - v01) * wx1)
     base = grad_flow + b * 2 * hw + ps
-    tl.store(base, (tl.sum(grad_x_acc, axis=0) * clip_x).to(grad_flow.dtype.element_ty), mask=p_ok)
-    tl.store(
-        base + hw, (tl.sum(grad_y_acc, axis=0) * clip_y).to(grad_flow.dtype.element_ty), mask=p_ok
-    )
+    tl.store(base, (grad_sx * clip_x).to(grad_flow.dtype.element_ty), mask=p_ok)
+    tl.store(base + hw, (grad_sy * clip_y).to(grad_flow.dtype.element_ty), mask=p_ok)
 
 
 @triton.jit
