@@ -351,6 +351,22 @@ def test_public_api_runs_triton_when_forced(backend, monkeypatch):
     torch.testing.assert_close(mask, reference.backward_warp_mask(flow), atol=0, rtol=0)
 
 
+@pytest.mark.skipif(CUDA, reason="CPU interpreter variant; the GPU one is the inductor test")
+def test_first_call_may_happen_inside_torch_compile():
+    """In a fresh process the lazy imports (triton, the kernel modules) trace under fullgraph."""
+    code = (
+        "import torch, flowdepth_ops.triton as T\n"
+        "def fn(a, b):\n"
+        "    assert T.is_available()[0]\n"
+        "    return T.correlation(a, T.backward_warp(b, a[:, :2]), 1).sum()\n"
+        "a, b = torch.randn(1, 2, 3, 4), torch.randn(1, 2, 3, 4)\n"
+        "got = torch.compile(fn, fullgraph=True, backend='aot_eager')(a, b)\n"
+        "torch.testing.assert_close(got, fn(a, b))\n"
+    )
+    environment = {**os.environ, "TRITON_INTERPRET": "1"}
+    subprocess.run([sys.executable, "-c", code], check=True, env=environment, timeout=300)
+
+
 def test_import_does_not_import_triton():
     code = (
         "import sys, flowdepth_ops, flowdepth_ops.triton; "

@@ -14,7 +14,6 @@ kernel variant for a CUDA target without a GPU: ``python -m flowdepth_ops.triton
 
 from __future__ import annotations
 
-import importlib
 import os
 
 import torch
@@ -28,8 +27,10 @@ def _triton_import_error() -> str | None:
     global _import_error, _imported
     if not _imported:
         try:
-            importlib.import_module("triton")
-            importlib.import_module("triton.language")
+            # Plain import statements (not importlib): torch.compile can trace through them
+            # when the first call of an op happens inside a compiled function.
+            import triton  # noqa: F401
+            import triton.language  # noqa: F401
         except Exception as error:  # any failure (also a broken install) means unavailable
             _import_error = f"triton is not importable ({type(error).__name__}: {error})"
         _imported = True
