@@ -423,7 +423,11 @@ def test_half_precision_within_tolerance(backend, dtype):
     tol = {"atol": 2e-2, "rtol": 2e-2} if dtype == torch.float16 else {"atol": 8e-2, "rtol": 5e-2}
     f1, f2 = (torch.randn(2, 64, 24, 40, device="cuda").to(dtype) for _ in range(2))
     m1, m2 = (torch.rand(2, 2, 24, 40, device="cuda").to(dtype) for _ in range(2))
-    flow = (torch.randn(2, 2, 24, 40, device="cuda") * 4).to(dtype)
+    # Keep sample points off integer coordinates: there bilinear interpolation has a kink, and
+    # a half flow hits integers often; the reference's normalise/unnormalise round trip can
+    # then land on the other side of the kink and pick the other one-sided flow gradient.
+    whole = (torch.randn(2, 2, 24, 40, device="cuda") * 4).round().clamp(-12, 12)
+    flow = (whole + 0.15 + 0.7 * torch.rand(2, 2, 24, 40, device="cuda")).to(dtype)
     cases = [
         (backend.correlation, reference.correlation, (f1, f2, 4, 1)),
         (backend.dual_head_correlation, reference.dual_head_correlation, (f1, m1, f2, m2, 4, 1)),
