@@ -159,6 +159,13 @@ def test_resume_continues_exactly_like_the_uninterrupted_run(full_run, synthetic
     assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4, 5]
 
 
+def test_dataloader_workers_do_not_change_the_batches(full_run, synthetic_raw, tmp_path):
+    """Augmentation is seeded per sample, so worker processes reproduce the same steps."""
+    _, _, expected = full_run
+    config = tiny_config(synthetic_raw, tmp_path, "data.num_workers=2", steps=(2, 2, 1))
+    assert Trainer(config).fit(stop_after_steps=2).losses == expected.losses[:2]
+
+
 def test_nan_in_a_loss_term_stops_and_keeps_the_last_good_checkpoint(
     synthetic_raw, tmp_path, monkeypatch
 ):

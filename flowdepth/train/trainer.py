@@ -1,10 +1,11 @@
 """The staged trainer: data order, optimiser steps, EMA, logging, checkpoints, resume, DDP.
 
-Data order is a pure function of ``(seed, stage, epoch)`` (:class:`ResumableSampler`), and a
-checkpoint records the position inside the epoch plus every RNG state (torch, numpy, python,
-the loss's tie-break generator, per rank), so a resumed run takes exactly the steps an
-uninterrupted run would have taken: the next loss is bitwise equal on the same machine and
-thread count.
+Data order is a pure function of ``(seed, stage, epoch)`` (:class:`ResumableSampler`), each
+sample's augmentation a pure function of ``(seed, stage, epoch, index)`` (:class:`SeededSamples`,
+so DataLoader workers do not matter), and a checkpoint records the position inside the epoch
+plus every RNG state (torch, numpy, python, the loss's tie-break generator, per rank). A
+resumed run therefore takes exactly the steps an uninterrupted run would have taken: the next
+loss is bitwise equal on the same machine, world size and thread count.
 
 Under torchrun every rank runs this same code; only rank 0 writes files. Gradients are
 averaged by DDP, so all ranks apply identical Adam steps and the EMA teacher, updated from
@@ -273,7 +274,7 @@ class Trainer:
         self.sampler.set_position(epoch_key, self.state.batch_in_epoch * self.config.batch_size)
         self.dataset.epoch_key = epoch_key
         # A private generator: otherwise each new iterator draws its worker base seed from the
-        # global torch RNG, at a different point in a resumed run than in the original one.
+        # global torch RNG, which would shift the RNG stream of a resumed run.
         generator = torch.Generator()
         generator.manual_seed(
             hash((self.config.seed, stage_index, self.state.epoch, self.context.rank)) % 2**63
