@@ -1,11 +1,9 @@
-"""Launch helpers shared by the Triton kernels: interpreter detection, dtypes, block sizes.
+"""Launch helpers shared by the Triton kernels: interpreter mode, dtypes, registration, configs.
 
 Imported only by the kernel modules, i.e. only after triton imported successfully.
 """
 
 from __future__ import annotations
-
-import os
 
 import torch
 import triton
@@ -13,10 +11,16 @@ import triton.language as tl
 from torch._subclasses.fake_tensor import is_fake
 from torch.library import custom_op, triton_op, wrap_triton
 
+from . import interpreting as _interpreting_now
+
+# Triton decides at decoration time whether a @triton.jit function is interpreted, and the
+# kernel modules are decorated right after this import: fix the mode once, for all of them.
+INTERPRETED = _interpreting_now()
+
 
 def interpreting() -> bool:
-    """True when ``TRITON_INTERPRET`` asks triton to run kernels in its CPU interpreter."""
-    return os.environ.get("TRITON_INTERPRET", "0").lower() not in ("", "0", "false", "off")
+    """Whether this process's kernels were built for triton's CPU interpreter."""
+    return INTERPRETED
 
 
 def accumulator_dtype(dtype: torch.dtype) -> tl.dtype:
