@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from .net import VARIANT_FLAGS, FlowDepthNet, ModelConfig, count_parameters
+from .config import VARIANT_FLAGS, ModelConfig
+from .net import FlowDepthNet, count_parameters
 
 PAPER_PARAMS_M = {"I": 19.97, "II": 18.22, "III": 19.00, "IV": 19.00, "V": 18.78, "VI": 19.55}
 
