@@ -351,6 +351,7 @@ def test_public_api_runs_triton_when_forced(backend, monkeypatch):
     torch.testing.assert_close(mask, reference.backward_warp_mask(flow), atol=0, rtol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(CUDA, reason="CPU interpreter variant; the GPU one is the inductor test")
 def test_first_call_may_happen_inside_torch_compile():
     """In a fresh process the lazy imports (triton, the kernel modules) trace under fullgraph."""
@@ -386,6 +387,7 @@ def test_is_available_reports_unimportable_triton():
     )
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(CUDA, reason="on a GPU the script runs for real (benchmarks/gpu_check.py)")
 def test_gpu_check_dry_run_agrees_with_reference():
     """The GPU check script runs end to end in the interpreter; its error column is tiny."""
