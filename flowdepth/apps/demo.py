@@ -37,7 +37,8 @@ class DemoSettings:
     panels: int = 3
 
 
-def _train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads: int | None):
+def train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads: int | None):
+    """The :class:`TrainConfig` of a demo-sized run of ``settings.variant``."""
     from ..train import StageConfig, TrainConfig
     from ..train.config import DataConfig
 
@@ -61,6 +62,28 @@ def _train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads
         output_dir=str(run_dir),
         log_every=10,
     )
+
+
+def prepare_synthetic_data(data_dir: Path, settings: DemoSettings) -> Path:
+    """Render the demo's synthetic data into ``data_dir`` unless the same config is there."""
+    synthetic = SyntheticConfig(
+        height=settings.height,
+        width=settings.width,
+        num_sequences=settings.sequences,
+        frames_per_sequence=settings.frames_per_sequence,
+        seed=settings.seed,
+    )
+    marker = data_dir / "synthetic_config.json"
+    if marker.is_file() and json.loads(marker.read_text()) == synthetic.to_dict():
+        print(f"using the synthetic data already in {data_dir}")
+        return data_dir
+    print(f"rendering synthetic driving scenes into {data_dir} ...")
+    summary = generate_dataset(data_dir, synthetic)
+    print(
+        f"  {summary.num_frames} frames, {summary.num_flow_pairs} flow pairs at "
+        f"{summary.height}x{summary.width} in {summary.seconds:.1f} s"
+    )
+    return data_dir
 
 
 def _write_panels(model, flow_root: Path, settings: DemoSettings, out_dir: Path) -> list[Path]:
@@ -111,27 +134,11 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
 
-    data_dir = out / "data"
-    synthetic = SyntheticConfig(
-        height=settings.height,
-        width=settings.width,
-        num_sequences=settings.sequences,
-        frames_per_sequence=settings.frames_per_sequence,
-        seed=settings.seed,
-    )
-    marker = data_dir / "synthetic_config.json"
-    if marker.is_file() and json.loads(marker.read_text()) == synthetic.to_dict():
-        print(f"[1/4] using the synthetic data already in {data_dir}")
-    else:
-        print(f"[1/4] rendering synthetic driving scenes into {data_dir} ...")
-        summary = generate_dataset(data_dir, synthetic)
-        print(
-            f"      {summary.num_frames} frames, {summary.num_flow_pairs} flow pairs at "
-            f"{summary.height}x{summary.width} in {summary.seconds:.1f} s"
-        )
+    print("[1/4] synthetic data")
+    data_dir = prepare_synthetic_data(out / "data", settings)
     roots = find_dataset_roots(data_dir)
 
-    config = _train_config(settings, roots.raw, out / "run", threads)
+    config = train_config(settings, roots.raw, out / "run", threads)
     trainer = Trainer(config)
     print(f"[2/4] evaluating the untrained variant {settings.variant} network ...")
     before = evaluate_model(trainer.model, data_dir, settings.height, settings.width)
