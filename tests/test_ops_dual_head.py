@@ -96,3 +96,16 @@ def test_warp_correlation_equals_composition(backend):
     assert_matches_reference(
         flowdepth_ops.warp_correlation, reference.warp_correlation, (f1, f2, flow), (2, 1)
     )
+
+
+def test_warp_correlation_gradcheck_float64(backend):
+    f1, f2 = (make((1, 2, 4, 5), dtype=torch.float64, seed=s, requires_grad=True) for s in (1, 2))
+    # fractional flow away from pixel boundaries, where the bilinear warp is differentiable
+    flow = (
+        torch.full((1, 2, 4, 5), 0.3, dtype=torch.float64)
+        + make((1, 2, 4, 5), dtype=torch.float64, seed=3).round()
+    )
+    flow.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda a, b, f: flowdepth_ops.warp_correlation(a, b, f, 1), (f1, f2, flow), fast_mode=True
+    )
