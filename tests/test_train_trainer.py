@@ -79,11 +79,14 @@ def test_full_run_writes_config_metrics_and_checkpoints(full_run):
     assert [r["stage"] for r in rows] == ["depth", "depth", "flow", "flow", "f2d"]
     assert "flow" not in rows[0] and "flow" in rows[2] and "depth/reprojection" in rows[0]
     assert all(r["steps_per_second"] > 0 for r in rows)
+    # Occlusion warm-up: early flow steps get a photometric signal, not only smoothness.
+    assert all(r["flow/photometric"] > 0 and r["flow/occluded_fraction"] == 0 for r in rows[2:])
     names = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
     assert names == ["last.pt", "stage1_depth.pt", "stage2_flow.pt", "stage3_f2d.pt"]
     checkpoint = load_checkpoint(result.checkpoint, expected_variant="VI")
     assert checkpoint["state"]["stage_index"] == 3 and checkpoint["state"]["global_step"] == 5
     assert checkpoint["state"]["ema_updates"] == 3  # one per step of the flow and f2d stages
+    assert checkpoint["state"]["flow_steps"] == 3
     assert any(k.startswith("teacher.") for k in checkpoint["model"])
     assert checkpoint["config"] == config.to_dict()
 

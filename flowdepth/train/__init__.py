@@ -23,9 +23,10 @@ from .config import (
     TrainConfig,
     load_config,
 )
+from .state import NonFiniteLossError, TrainResult, TrainState
 
 if TYPE_CHECKING:
-    from .trainer import NonFiniteLossError, Trainer, TrainResult
+    from .trainer import Trainer
 
 __all__ = [
     "CheckpointError",
@@ -37,6 +38,7 @@ __all__ = [
     "StageConfig",
     "TrainConfig",
     "TrainResult",
+    "TrainState",
     "Trainer",
     "load_config",
     "load_checkpoint",
@@ -48,7 +50,7 @@ __all__ = [
 def __getattr__(name: str):
     # The trainer pulls in the models and losses; importing it lazily keeps
     # `import flowdepth.train` (config, checkpoints) light.
-    if name in ("Trainer", "TrainResult", "NonFiniteLossError", "TrainState"):
+    if name == "Trainer":
         from . import trainer
 
         return getattr(trainer, name)

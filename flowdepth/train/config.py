@@ -58,6 +58,9 @@ class LossConfig:
     ``"auto"`` (supervised whenever a batch carries ``flow_gt``). ``flow_smoothness`` is
     the unsupervised loss's ``smooth_weight`` (ARFlow's KITTI value, 50); ``flow_census``
     swaps SSIM + L1 for the census distance in the flow photometric term.
+    ``flow_occlusion_after``: flow-training steps before the forward-backward occlusion mask
+    is applied (UFlow's ``occ_after_num_steps``); until then every pixel counts. A fresh
+    network's two flows disagree everywhere, so the mask would otherwise hide every pixel.
     """
 
     depth_weight: float = 1.0
@@ -66,6 +69,7 @@ class LossConfig:
     automask: bool = True
     flow_smoothness: float = 50.0
     flow_census: bool = False
+    flow_occlusion_after: int = 500
     flow_supervision: str = "unsupervised"
 
 
@@ -173,6 +177,10 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(
             "loss.flow_supervision must be 'unsupervised', 'supervised' or 'auto', got "
             f"{config.loss.flow_supervision!r}"
+        )
+    if config.loss.flow_occlusion_after < 0:
+        raise ConfigError(
+            f"loss.flow_occlusion_after must be >= 0, got {config.loss.flow_occlusion_after}"
         )
     if not 0.0 <= config.ema_decay < 1.0:
         raise ConfigError(f"ema_decay must be in [0, 1), got {config.ema_decay}")

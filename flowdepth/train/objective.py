@@ -71,6 +71,7 @@ class TrainingObjective(nn.Module):
         batch: dict[str, torch.Tensor],
         *,
         flow_loss: bool,
+        occlusion: bool = True,
         generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Total loss and its detached terms.
@@ -80,6 +81,9 @@ class TrainingObjective(nn.Module):
                 ``frame_offsets``; ``"K"``, ``"inv_K"`` (B, 4, 4) in pixels of (H, W);
                 optionally ``"flow_gt"`` (B, 2, H, W) and ``"flow_valid"`` (B, 1, H, W).
             flow_loss: add the flow loss (stages ``flow`` and ``f2d``).
+            occlusion: mask the unsupervised flow loss with the forward-backward check;
+                off, every pixel counts in both directions (the warm-up of
+                ``LossConfig.flow_occlusion_after``).
             generator: RNG of the depth loss's tie-break noise.
 
         Returns:
@@ -106,14 +110,16 @@ class TrainingObjective(nn.Module):
         loss = self.losses.depth_weight * depth
         terms = {"depth": depth.detach(), **{f"depth/{k}": v for k, v in depth_terms.items()}}
         if flow_loss:
-            flow, flow_terms = self._flow_loss(batch, output)
+            flow, flow_terms = self._flow_loss(batch, output, occlusion)
             loss = loss + self.losses.flow_weight * flow
             terms["flow"] = flow.detach()
             terms.update({f"flow/{k}": v for k, v in flow_terms.items()})
         terms["loss"] = loss.detach()
         return loss, terms
 
-    def _flow_loss(self, batch: dict[str, torch.Tensor], output) -> tuple[torch.Tensor, dict]:
+    def _flow_loss(
+        self, batch: dict[str, torch.Tensor], output, occlusion: bool
+    ) -> tuple[torch.Tensor, dict]:
         mode = self.losses.flow_supervision
         has_gt = "flow_gt" in batch
         if mode == "supervised" and not has_gt:
@@ -123,12 +129,17 @@ class TrainingObjective(nn.Module):
             )
         if mode == "supervised" or (mode == "auto" and has_gt):
             return supervised_flow_loss(output.flow, batch["flow_gt"], batch.get("flow_valid"))
-        color = batch["color"]
-        return unsupervised_flow_loss(
-            self._frame(color, 0),
-            self._frame(color, 1),
-            output.flow,
-            output.flow_backward,
-            smooth_weight=self.losses.flow_smoothness,
-            census=self.losses.flow_census,
+        image_t, image_t1 = self._frame(batch["color"], 0), self._frame(batch["color"], 1)
+        options = {"smooth_weight": self.losses.flow_smoothness, "census": self.losses.flow_census}
+        if occlusion:
+            return unsupervised_flow_loss(
+                image_t, image_t1, output.flow, output.flow_backward, **options
+            )
+        # Both directions without the mask: a fresh network's forward and backward flows
+        # disagree everywhere, so the check would mask every pixel and leave only smoothness.
+        forward, forward_terms = unsupervised_flow_loss(image_t, image_t1, output.flow, **options)
+        backward, backward_terms = unsupervised_flow_loss(
+            image_t1, image_t, output.flow_backward, **options
         )
+        terms = {k: (forward_terms[k] + backward_terms[k]) / 2 for k in forward_terms}
+        return (forward + backward) / 2, terms

@@ -18,7 +18,7 @@ import math
 import random
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -49,44 +49,13 @@ from .distributed import (
 from .metrics import MetricsLog, MetricWindow
 from .objective import TrainingObjective
 from .stages import StagePlan, build_optimizer, plan_stage, select_trainable
+from .state import NonFiniteLossError, TrainResult, TrainState, resolve_resume_path
 
 # Spreads the sampler seeds of different stages apart (stage k, epoch e -> k * this + e).
 _STAGE_EPOCH_STRIDE = 100_003
 _PROGRESS_TERMS = ("loss", "depth", "flow")
 
-
-class NonFiniteLossError(FloatingPointError, ValueError):
-    """A loss term (or the gradient) became NaN/Inf; the message names step and term."""
-
-
-@dataclass
-class TrainState:
-    """Position in the schedule after ``global_step`` completed optimiser steps."""
-
-    stage_index: int = 0
-    stage_step: int = 0
-    epoch: int = 0
-    batch_in_epoch: int = 0
-    global_step: int = 0
-    ema_updates: int = 0
-
-
-@dataclass
-class TrainResult:
-    """What :meth:`Trainer.fit` returns (on every rank; files exist only on rank 0).
-
-    ``losses``: total loss of each step this call ran (this rank's batch).
-    ``final_terms``: every term of the last step. ``checkpoint``: the last file written.
-    ``completed``: all stages finished (False when ``stop_after_steps`` cut the run short).
-    """
-
-    run_dir: Path
-    global_step: int
-    stage_index: int
-    completed: bool
-    checkpoint: Path | None
-    losses: list[float] = field(default_factory=list)
-    final_terms: dict[str, float] = field(default_factory=dict)
+__all__ = ["NonFiniteLossError", "TrainResult", "TrainState", "Trainer", "build_networks"]
 
 
 def build_networks(config: TrainConfig) -> tuple[nn.Module, nn.Module]:
@@ -101,16 +70,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
-
-
-def resolve_resume_path(path: str | Path) -> Path:
-    """A checkpoint file, or a run folder (its ``checkpoints/last.pt``)."""
-    path = Path(path)
-    if path.is_dir():
-        for candidate in (path / "checkpoints" / "last.pt", path / "last.pt"):
-            if candidate.is_file():
-                return candidate
-    return path
 
 
 class Trainer:
@@ -255,6 +214,7 @@ class Trainer:
             stage_index=index + 1,
             global_step=self.state.global_step,
             ema_updates=self.state.ema_updates,
+            flow_steps=self.state.flow_steps,
         )
         stage_file = self._save(f"stage{index + 1}_{stage.name}.pt", None)
         if self.context.is_main:
@@ -308,7 +268,10 @@ class Trainer:
             k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v
             for k, v in batch.items()
         }
-        loss, terms = step_module(batch, flow_loss=plan.flow_loss, generator=self.loss_generator)
+        occlusion = self.state.flow_steps >= self.config.loss.flow_occlusion_after
+        loss, terms = step_module(
+            batch, flow_loss=plan.flow_loss, occlusion=occlusion, generator=self.loss_generator
+        )
         values = dict(zip(terms, torch.stack(list(terms.values())).tolist(), strict=True))
         self._check_finite(values, plan)
         optimizer.zero_grad(set_to_none=True)
@@ -318,6 +281,8 @@ class Trainer:
         if plan.updates_teacher:
             self.model.update_teacher(self.state.ema_updates)
             self.state.ema_updates += 1
+        if plan.flow_loss:
+            self.state.flow_steps += 1
         return values
 
     def _check_finite(self, values: dict[str, float], plan: StagePlan) -> None:
