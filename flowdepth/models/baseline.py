@@ -27,6 +27,7 @@ from .layers import (
     upsample_flow,
 )
 from .outputs import FlowDepthOutput
+from .stacked import stacked_dense_forward
 
 PYRAMID_CHANNELS = (16, 32, 64, 96, 128, 196)
 ESTIMATOR_LEVELS = (5, 4, 3, 2, 1)  # pyramid indices 1/64 .. 1/4, coarse to fine
@@ -94,11 +95,20 @@ class PWCNet(nn.Module):
         self.context = ContextNetwork(self.estimators[-1].feature_channels)
 
     def forward(
-        self, image_t: torch.Tensor, image_t1: torch.Tensor, bidirectional: bool = False
+        self,
+        image_t: torch.Tensor,
+        image_t1: torch.Tensor,
+        bidirectional: bool = False,
+        stacked: bool = False,
+        pyramid: list[torch.Tensor] | None = None,
     ) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
+        """``stacked``: estimators through :func:`stacked_dense_forward` (inference speed).
+        ``pyramid``: precomputed ``self.pyramid(torch.cat([image_t, image_t1]))`` (sequences
+        reuse each frame's features); the images then only give the batch size."""
         batch = image_t.shape[0]
         pairing = FramePairing(batch, bidirectional)
-        pyramid = self.pyramid(torch.cat([image_t, image_t1]))
+        if pyramid is None:
+            pyramid = self.pyramid(torch.cat([image_t, image_t1]))
         up_flow = up_feat = None
         flows: list[torch.Tensor] = []
         for order, level in enumerate(ESTIMATOR_LEVELS):
@@ -108,8 +118,20 @@ class PWCNet(nn.Module):
             cost = F.leaky_relu(correlation(first, second, self.max_displacement), LEAKY_SLOPE)
             inputs = [cost] if order == 0 else [cost, first, up_flow, up_feat]
             estimator = self.estimators[order]
+            last = order == len(ESTIMATOR_LEVELS) - 1
+            if stacked:
+                finer = None if last else tuple(pyramid[level - 1].shape[-2:])
+                flow, up_flow, up_feat = stacked_dense_forward(
+                    estimator,
+                    torch.cat(inputs, dim=1),
+                    up_flow,
+                    self.context if last else None,
+                    finer,
+                )
+                flows.insert(0, flow)
+                continue
             flow, features = estimator(torch.cat(inputs, dim=1), up_flow)
-            if order == len(ESTIMATOR_LEVELS) - 1:
+            if last:
                 flow = flow + self.context(features)
             else:
                 finer = pyramid[level - 1].shape[-2:]
@@ -136,11 +158,16 @@ class MonodepthPWCBaseline(nn.Module):
         image_t1: torch.Tensor,
         backward: bool = False,
         with_disp_t1: bool = True,
+        fast: bool = False,
+        pyramid: list[torch.Tensor] | None = None,
     ) -> FlowDepthOutput:
+        """``fast``/``pyramid``: see :meth:`PWCNet.forward` (``stacked``/``pyramid``)."""
         batch = image_t.shape[0]
         frames = torch.cat([image_t, image_t1]) if with_disp_t1 else image_t
         disps = self.depth_decoder(self.depth_encoder(frames))
-        flow, flow_backward = self.pwc(image_t, image_t1, bidirectional=backward)
+        flow, flow_backward = self.pwc(
+            image_t, image_t1, bidirectional=backward, stacked=fast, pyramid=pyramid
+        )
         return FlowDepthOutput(
             disp_t=[d[:batch] for d in disps],
             disp_t1=[d[batch:] for d in disps] if with_disp_t1 else [],

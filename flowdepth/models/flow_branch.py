@@ -15,6 +15,7 @@ from torch import nn
 from .exchange import D2FFusion, DualHeadMaskNet, cost_volume, first_frame_features, warp_to_first
 from .flow_decoder import ContextNetwork, DenseFlowEstimator, estimator_in_channels
 from .layers import FramePairing
+from .stacked import stacked_dense_forward
 
 ENCODER_CHANNELS = (512, 256, 128, 64)  # ResNet-18 at 1/32, 1/16, 1/8, 1/4
 DEPTH_CHANNELS = (256, 128, 64, 32)  # depth decoder upconv(i, 0) at the same resolutions
@@ -93,6 +94,7 @@ class FlowBranch(nn.Module):
         depth_feature: torch.Tensor | None,
         pairing: FramePairing,
         state: BranchState,
+        stacked: bool = False,
     ) -> LevelResult:
         """Run level ``level`` (0 = 1/32 ... 3 = 1/4) and advance ``state`` in place.
 
@@ -100,6 +102,8 @@ class FlowBranch(nn.Module):
             encoder_feature: (2B, C_en, h, w) per-frame encoder features (t rows, then t+1).
             depth_feature: (2B, C_d, h, w) per-frame Φ_depth, or ``None`` without D2F.
             pairing: which per-frame rows form (first, second) pairs (P rows each).
+            stacked: run the estimator (and context) through :func:`stacked_dense_forward`
+                (inference speed; equal up to float32 round-off, no dense features kept).
 
         Returns:
             flow (P, 2, h, w) first -> second in pixels (context-refined at the finest level)
@@ -126,9 +130,19 @@ class FlowBranch(nn.Module):
         if state.up_flow is not None:
             inputs += [state.up_flow, state.up_feat]
         estimator = self.estimators[level]
+        last = level == self.num_levels - 1
+        if stacked:
+            size = None if last else (2 * first.shape[-2], 2 * first.shape[-1])
+            context = self.context if last else None
+            flow, up_flow, up_feat = stacked_dense_forward(
+                estimator, torch.cat(inputs, dim=1), state.up_flow, context, size
+            )
+            state.up_flow, state.up_feat = up_flow, up_feat
+            state.flows.append(flow)
+            return LevelResult(flow=flow, first=first, second=second)
         flow, features = estimator(torch.cat(inputs, dim=1), state.up_flow)
 
-        if level == self.num_levels - 1:
+        if last:
             flow = flow + self.context(features)
             state.up_flow = state.up_feat = None
         else:

@@ -23,6 +23,7 @@ read frame t+1's unrefined and frame t's refined depth features).
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -88,17 +89,59 @@ class FlowDepthNet(nn.Module):
             return self.baseline(image_t, image_t1, backward=backward)
         return self._run(image_t, image_t1, backward=backward, with_disp_t1=True)
 
-    def predict(self, image_t: torch.Tensor, image_t1: torch.Tensor) -> FlowDepthOutput:
+    def predict(
+        self, image_t: torch.Tensor, image_t1: torch.Tensor, fast: bool = True
+    ) -> FlowDepthOutput:
         """Inference outputs only: ``disp_t`` and ``flow`` (``disp_t1`` empty, no masks).
 
         Call in ``eval()`` mode (ideally under ``torch.inference_mode()``) so the EMA teacher
         runs. The frame-t+1 depth decoder still runs to 1/4 because D2F reads its features.
+        ``fast`` runs the flow estimators in their stacked form (:mod:`.stacked`): the same
+        outputs up to float32 round-off; ``fast=False`` is the plain module-by-module path.
         """
         check_image_pair(image_t, image_t1)
-        if not self.config.shared_encoder:
-            out = self.baseline(image_t, image_t1, backward=False, with_disp_t1=False)
+        return self._predict(image_t, image_t1, fast, None)
+
+    def predict_sequence(
+        self, frames: Sequence[torch.Tensor], fast: bool = True
+    ) -> list[FlowDepthOutput]:
+        """``predict`` of every consecutive pair ``(frames[k], frames[k+1])``, encoding each frame once.
+
+        Args:
+            frames: T >= 2 tensors (B, 3, H, W) in [0, 1], one shape.
+
+        Returns:
+            T - 1 outputs, pair k as ``predict(frames[k], frames[k+1], fast)`` returns it (up
+            to float32 round-off). The shared encoder (variants II-VI) or PWC-Net's feature
+            pyramid (variant I) runs once per frame; frame t+1's features serve both its pairs.
+        """
+        frames = list(frames)
+        if len(frames) < 2:
+            raise ValueError(f"predict_sequence needs at least 2 frames, got {len(frames)}")
+        for image_t, image_t1 in zip(frames[:-1], frames[1:], strict=True):
+            check_image_pair(image_t, image_t1)
+        if self.config.shared_encoder:
+            encode = self.encoder
         else:
-            out = self._run(image_t, image_t1, backward=False, with_disp_t1=False)
+            encode = self.baseline.pwc.pyramid
+        outputs = []
+        previous = encode(frames[0])
+        for image_t, image_t1 in zip(frames[:-1], frames[1:], strict=True):
+            current = encode(image_t1)
+            pair = [torch.cat([a, b]) for a, b in zip(previous, current, strict=True)]
+            outputs.append(self._predict(image_t, image_t1, fast, pair))
+            previous = current
+        return outputs
+
+    def _predict(self, image_t, image_t1, fast: bool, features) -> FlowDepthOutput:
+        if not self.config.shared_encoder:
+            out = self.baseline(
+                image_t, image_t1, backward=False, with_disp_t1=False, fast=fast, pyramid=features
+            )
+        else:
+            out = self._run(
+                image_t, image_t1, backward=False, with_disp_t1=False, fast=fast, features=features
+            )
         return FlowDepthOutput(disp_t=out.disp_t, disp_t1=[], flow=out.flow)
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -155,11 +198,19 @@ class FlowDepthNet(nn.Module):
         return self.flow_branch, teacher, [self.flow_branch, teacher]
 
     def _run(
-        self, image_t: torch.Tensor, image_t1: torch.Tensor, backward: bool, with_disp_t1: bool
+        self,
+        image_t: torch.Tensor,
+        image_t1: torch.Tensor,
+        backward: bool,
+        with_disp_t1: bool,
+        fast: bool = False,
+        features: list[torch.Tensor] | None = None,
     ) -> FlowDepthOutput:
+        """``features``: precomputed ``self.encoder(torch.cat([image_t, image_t1]))``."""
         batch = image_t.shape[0]
         pairing = FramePairing(batch, bidirectional=backward)
-        features = self.encoder(torch.cat([image_t, image_t1]))
+        if features is None:
+            features = self.encoder(torch.cat([image_t, image_t1]))
         output_branch, f2d_branch, running = self._branches()
         states = {id(branch): BranchState() for branch in running}
 
@@ -177,6 +228,7 @@ class FlowDepthNet(nn.Module):
                         depth_feature if self.config.d2f else None,
                         pairing,
                         states[id(branch)],
+                        stacked=fast,
                     )
             if self.f2d is not None:
                 fed = results[id(f2d_branch)]  # pair rows [0, B) are t -> t+1 in both pairings

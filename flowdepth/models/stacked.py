@@ -1,0 +1,135 @@
+"""Inference form of the PWC-Net dense estimator: the same weights, regrouped by input block.
+
+A dense block reads ``cat([y_{k-1}, ..., y_0, x0])`` at layer k; a convolution is linear in its
+input channels, so layer k's pre-activation is the sum of one convolution per block. Grouping
+those per-block convolutions by the block they READ turns the 5 dense convs, the flow predictor
+(2 output channels), the feature deconvolution (2 output channels) and, at the finest level, the
+first context conv into 6 wider convolutions (one per block: x0, y_0 .. y_4), each computed once
+and split. Why it pays on CPU: convolutions with 2 output channels run at a few GFLOP/s in
+oneDNN (an 80x256 one costs as much as a 64-channel conv), the growing concatenations are never
+materialised, and wide convolutions run closest to peak. Multiply-adds are unchanged; only the
+summation order differs (float32 round-off).
+
+The ``ConvTranspose2d(k=4, s=2, p=1)`` feature upsampling is rewritten as a 3x3 convolution with
+4 sub-pixel phases per output channel followed by ``pixel_shuffle(2)`` (:func:`deconv_as_conv`).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .flow_decoder import DENSE_CHANNELS, ContextNetwork, DenseFlowEstimator
+from .layers import LEAKY_SLOPE, crop_to
+
+# ConvTranspose2d(k=4, s=2, p=1): output row 2m + a reads input row m + d with kernel row
+# ``a + 1 - 2d``; the two (d, kernel row) taps of each phase a.
+_PHASE_TAPS = {0: ((0, 1), (-1, 3)), 1: ((0, 2), (1, 0))}
+
+
+def deconv_as_conv(deconv: nn.ConvTranspose2d) -> torch.Tensor:
+    """Weight ``(4 * C_out, C_in, 3, 3)`` of a padding-1 3x3 conv equal to ``deconv`` before
+    ``pixel_shuffle(2)`` (channel ``c * 4 + 2a + b`` is output channel c at sub-pixel (a, b)).
+
+    ``deconv`` must be ``ConvTranspose2d(C_in, C_out, 4, stride=2, padding=1)``; its bias is not
+    included (add it after the shuffle).
+    """
+    if (
+        deconv.kernel_size != (4, 4)
+        or deconv.stride != (2, 2)
+        or deconv.padding != (1, 1)
+        or deconv.dilation != (1, 1)
+        or deconv.groups != 1
+        or deconv.output_padding != (0, 0)
+    ):
+        raise ValueError(
+            f"deconv_as_conv needs a 4x4 stride-2 padding-1 deconvolution, got {deconv}"
+        )
+    weight = deconv.weight  # (C_in, C_out, 4, 4)
+    c_in, c_out = weight.shape[:2]
+    conv = weight.new_zeros(c_out, 2, 2, c_in, 3, 3)
+    for a, row_taps in _PHASE_TAPS.items():
+        for b, col_taps in _PHASE_TAPS.items():
+            for dy, ky in row_taps:
+                for dx, kx in col_taps:
+                    conv[:, a, b, :, dy + 1, dx + 1] = weight[:, :, ky, kx].t()
+    return conv.reshape(4 * c_out, c_in, 3, 3)
+
+
+def _block(weight: torch.Tensor, layers_before: int, source: int, x0_channels: int) -> torch.Tensor:
+    """Input-channel slice of ``weight`` that reads ``source`` (-1 = x0, j = y_j) for a consumer
+    whose input is ``cat([y_{n-1}, ..., y_0, x0])`` with ``n = layers_before``."""
+    widths = DENSE_CHANNELS[:layers_before]
+    if source < 0:
+        start, width = sum(widths), x0_channels
+    else:
+        start, width = sum(widths[source + 1 :]), widths[source]
+    return weight[:, start : start + width]
+
+
+def stacked_dense_forward(
+    estimator: DenseFlowEstimator,
+    x0: torch.Tensor,
+    up_flow: torch.Tensor | None,
+    context: ContextNetwork | None = None,
+    upsample_size: tuple[int, int] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """``estimator(x0, up_flow)`` (+ context residual, + ``estimator.upsample``) without the dense
+    concatenations.
+
+    Args:
+        x0: (N, estimator.in_channels, h, w) estimator input.
+        up_flow: (N, 2, h, w) coarser flow in pixels of this level, or ``None``.
+        context: add ``context(features)`` to the flow (the finest level).
+        upsample_size: also return ``estimator.upsample(flow, features, upsample_size)``.
+
+    Returns:
+        flow (N, 2, h, w), and up_flow, up_feat (N, 2, *upsample_size) or ``None, None``.
+    """
+    c0 = x0.shape[1]
+    layers = len(estimator.dense)
+    final_consumers = [(estimator.predict_flow.weight, 2)]
+    if context is not None:
+        first_context = context.layers[0][0]
+        final_consumers.append((first_context.weight, first_context.out_channels))
+    if upsample_size is not None:
+        feature_deconv = deconv_as_conv(estimator.upfeat)
+        final_consumers.append((feature_deconv, feature_deconv.shape[0]))
+    dense_weights = [seq[0].weight for seq in estimator.dense]
+
+    finals: list[torch.Tensor | None] = [None] * len(final_consumers)
+    pending: list[torch.Tensor | None] = [None] * layers
+    source = x0
+    for source_index in range(-1, layers):
+        parts = [
+            _block(dense_weights[k], k, source_index, c0) for k in range(source_index + 1, layers)
+        ]
+        parts += [_block(w, layers, source_index, c0) for w, _ in final_consumers]
+        stacked = F.conv2d(source, torch.cat(parts), padding=1)
+        sizes = [p.shape[0] for p in parts]
+        pieces = torch.split(stacked, sizes, dim=1)
+        for offset, k in enumerate(range(source_index + 1, layers)):
+            piece = pieces[offset]
+            pending[k] = piece if pending[k] is None else pending[k].add_(piece)
+        for i, piece in enumerate(pieces[layers - source_index - 1 :]):
+            finals[i] = piece if finals[i] is None else finals[i].add_(piece)
+        if source_index + 1 < layers:
+            k = source_index + 1
+            bias = estimator.dense[k][0].bias.view(1, -1, 1, 1)
+            source = F.leaky_relu(pending[k].add_(bias), LEAKY_SLOPE)
+            pending[k] = None
+
+    flow = finals[0] + estimator.predict_flow.bias.view(1, -1, 1, 1)
+    if up_flow is not None:
+        flow = flow + up_flow
+    index = 1
+    if context is not None:
+        first_context = context.layers[0][0]
+        hidden = F.leaky_relu(finals[index] + first_context.bias.view(1, -1, 1, 1), LEAKY_SLOPE)
+        flow = flow + context.predict_flow(context.layers[1:](hidden))
+        index += 1
+    if upsample_size is None:
+        return flow, None, None
+    up_feat = F.pixel_shuffle(finals[index], 2) + estimator.upfeat.bias.view(1, -1, 1, 1)
+    return flow, crop_to(estimator.upflow(flow), upsample_size), crop_to(up_feat, upsample_size)

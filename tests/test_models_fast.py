@@ -1,0 +1,128 @@
+"""The fast inference path (stacked estimators, per-frame encoding of sequences) equals the plain one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from flowdepth.models import FlowDepthNet, ModelConfig
+from flowdepth.models.flow_decoder import ContextNetwork, DenseFlowEstimator
+from flowdepth.models.stacked import deconv_as_conv, stacked_dense_forward
+
+TOLERANCE = {"atol": 1e-4, "rtol": 1e-4}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def frames(count: int, height: int = 64, width: int = 128, seed: int = 1) -> list[torch.Tensor]:
+    """A short sequence drifting 2 px per frame, so consecutive flows are not trivial."""
+    generator = torch.Generator().manual_seed(seed)
+    base = torch.rand(1, 3, height, width, generator=generator)
+    noise = [torch.rand(1, 3, height, width, generator=generator) for _ in range(count)]
+    return [torch.roll(base, shifts=2 * k, dims=-1) * 0.9 + 0.1 * n for k, n in enumerate(noise)]
+
+
+def build(variant: str) -> FlowDepthNet:
+    torch.manual_seed(0)
+    model = FlowDepthNet(ModelConfig.variant(variant)).eval()
+    with torch.no_grad():  # move the teacher away from the student so using the wrong one shows
+        if model.teacher is not None:
+            for parameter in model.teacher.teacher.parameters():
+                parameter.mul_(1.1)
+    return model
+
+
+def assert_outputs_close(a, b):
+    assert len(a.disp_t) == len(b.disp_t) and len(a.flow) == len(b.flow)
+    for x, y in zip(a.disp_t + a.flow, b.disp_t + b.flow, strict=True):
+        assert x.shape == y.shape
+        torch.testing.assert_close(x, y, **TOLERANCE)
+
+
+@pytest.mark.parametrize("size", [(5, 7), (6, 8)])
+def test_deconv_as_conv_equals_transposed_convolution(size):
+    torch.manual_seed(0)
+    deconv = nn.ConvTranspose2d(9, 3, 4, stride=2, padding=1)
+    x = torch.randn(2, 9, *size)
+    conv = deconv_as_conv(deconv)
+    assert conv.shape == (12, 9, 3, 3)
+    with torch.no_grad():
+        expected = deconv(x)
+        got = nn.functional.pixel_shuffle(nn.functional.conv2d(x, conv, padding=1), 2)
+        got = got + deconv.bias.view(1, -1, 1, 1)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_deconv_as_conv_rejects_other_geometries():
+    with pytest.raises(ValueError, match="4x4 stride-2 padding-1"):
+        deconv_as_conv(nn.ConvTranspose2d(4, 2, 3, stride=2, padding=1))
+
+
+@pytest.mark.parametrize("with_up_flow", [False, True])
+def test_stacked_estimator_equals_dense_block(with_up_flow):
+    torch.manual_seed(0)
+    in_channels = 81 + 32 + (4 if with_up_flow else 0)
+    estimator = DenseFlowEstimator(in_channels, upsample=True).eval()
+    context = ContextNetwork(estimator.feature_channels).eval()
+    x = torch.randn(2, in_channels, 10, 14)
+    up_flow = torch.randn(2, 2, 10, 14) if with_up_flow else None
+    with torch.no_grad():
+        flow, features = estimator(x, up_flow)
+        up_flow_ref, up_feat_ref = estimator.upsample(flow, features, (20, 28))
+        refined_ref = flow + context(features)
+        got_flow, got_up_flow, got_up_feat = stacked_dense_forward(
+            estimator, x, up_flow, upsample_size=(20, 28)
+        )
+        refined, none_flow, none_feat = stacked_dense_forward(estimator, x, up_flow, context)
+    torch.testing.assert_close(got_flow, flow, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got_up_flow, up_flow_ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got_up_feat, up_feat_ref, atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(refined, refined_ref, atol=1e-5, rtol=1e-5)
+    assert none_flow is None and none_feat is None
+
+
+@pytest.mark.parametrize("variant", ["I", "V", "VI"])
+def test_fast_predict_equals_plain_predict(variant):
+    model = build(variant)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    image_t, image_t1 = frames(2)
+    with torch.inference_mode():
+        plain = model.predict(image_t, image_t1, fast=False)
+        fast = model.predict(image_t, image_t1)
+    assert_outputs_close(fast, plain)
+    assert fast.disp_t1 == [] and fast.flow_backward is None and fast.masks_t is None
+    # the fast path regroups weights into temporaries; the model itself is untouched
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key]), key
+
+
+@pytest.mark.parametrize("variant", ["I", "V", "VI"])
+def test_predict_sequence_equals_pairwise_predict(variant):
+    model = build(variant)
+    sequence = frames(4)
+    with torch.inference_mode():
+        outputs = model.predict_sequence(sequence)
+        pairwise = [
+            model.predict(a, b, fast=False)
+            for a, b in zip(sequence[:-1], sequence[1:], strict=True)
+        ]
+    assert len(outputs) == 3
+    for got, expected in zip(outputs, pairwise, strict=True):
+        assert_outputs_close(got, expected)
+    # the pairs really differ, so a stale cache would be caught
+    assert (pairwise[0].flow[1] - pairwise[2].flow[1]).abs().max() > 1e-4
+
+
+def test_predict_sequence_checks_its_frames():
+    model = build("II")
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        model.predict_sequence(frames(1))
+    with pytest.raises(ValueError, match="differ in shape"):
+        model.predict_sequence([torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 96)])
