@@ -11,7 +11,6 @@ it is forced, so CPU-only paths never touch triton.
 
 from __future__ import annotations
 
-import importlib
 import os
 import warnings
 from collections.abc import Callable
@@ -44,6 +43,10 @@ class Backend:
     def availability(self) -> tuple[bool, str]:
         return True, "always available"
 
+    def dtypes_for(self, op: str) -> frozenset[torch.dtype]:
+        """The dtypes this backend runs ``op`` in."""
+        return self.dtypes
+
     def devices(self) -> frozenset[str]:
         raise NotImplementedError
 
@@ -64,8 +67,9 @@ class Backend:
                 )
             )
         dtype = tensors[0].dtype
-        if dtype not in self.dtypes:
-            names = sorted(str(d).removeprefix("torch.") for d in self.dtypes)
+        dtypes = self.dtypes_for(op)
+        if dtype not in dtypes:
+            names = sorted(str(d).removeprefix("torch.") for d in dtypes)
             reasons.append(
                 Reason(f"{self.name}: dtype {dtype} not supported (only {names})", TypeError)
             )
@@ -90,7 +94,14 @@ class CppBackend(Backend):
 
     name: str = "cpp"
     dtypes: frozenset[torch.dtype] = frozenset({torch.float32, torch.float64})
+    # Ops that also take other dtypes (correlation: bfloat16 with float32 accumulation).
+    extra_dtypes: dict[str, frozenset[torch.dtype]] = field(
+        default_factory=lambda: {"correlation": frozenset({torch.bfloat16})}
+    )
     implementations: dict[str, Callable] = field(default_factory=dict)
+
+    def dtypes_for(self, op: str) -> frozenset[torch.dtype]:
+        return self.dtypes | self.extra_dtypes.get(op, frozenset())
 
     def availability(self) -> tuple[bool, str]:
         return _extension.LOADED, _extension.STATUS
@@ -107,6 +118,7 @@ class CppBackend(Backend):
 
 class TritonBackend(Backend):
     name = "triton"
+    dtypes = frozenset({torch.float16, torch.bfloat16, torch.float32, torch.float64})
 
     def __init__(self) -> None:
         self._module: ModuleType | None = None
@@ -114,8 +126,13 @@ class TritonBackend(Backend):
 
     def _load(self) -> ModuleType | None:
         if self._module is None and not self._import_error:
+            # A plain import statement (not importlib): torch.compile(fullgraph=True) traces
+            # it when the first call happens inside a compiled region. Importing
+            # flowdepth_ops.triton is cheap and does not import triton itself.
             try:
-                self._module = importlib.import_module("flowdepth_ops.triton")
+                import flowdepth_ops.triton as triton_backend
+
+                self._module = triton_backend
             except ImportError as error:
                 self._import_error = f"flowdepth_ops.triton is not importable ({error})"
         return self._module

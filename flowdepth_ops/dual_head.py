@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _dispatch, _extension
-from .correlation import _correlation_cpp, check_correlation_args
+from .correlation import check_correlation_args
 
 
 def check_dual_head_args(features: torch.Tensor, masks: torch.Tensor, names=("features", "masks")):
@@ -49,7 +49,8 @@ def dual_head_correlation(
     """``correlation(dual_head_product(f1, m1), dual_head_product(f2, m2))`` without the K*C channels.
 
     Uses the exact identity ``correlation(m1, m2) * correlation(f1, f2)`` (each normalised by
-    its own channel count) on the C++ backend, so no (B, K*C, H, W) tensor is allocated.
+    its own channel count): the C++ backend computes both sums in one fused pass over the rows
+    (C + K instead of K*C multiply-adds per entry), so no (B, K*C, H, W) tensor is allocated.
 
     Args:
         f1, f2: (B, C, H, W) float features; m1, m2: (B, K, H, W) masks; one dtype and device.
@@ -71,8 +72,12 @@ def _dual_head_product_cpp(features: torch.Tensor, masks: torch.Tensor) -> torch
 
 
 def _dual_head_correlation_cpp(f1, m1, f2, m2, max_displacement=4, dilation_patch=1):
-    mask_cost = _correlation_cpp(m1, m2, max_displacement, dilation_patch)
-    return mask_cost * _correlation_cpp(f1, f2, max_displacement, dilation_patch)
+    # The backward needs correlation(f1, f2); keep it only when a gradient can be asked for.
+    keep = torch.is_grad_enabled() and any(t.requires_grad for t in (f1, m1, f2, m2))
+    out, _ = torch.ops.flowdepth_ops.dual_head_correlation_forward(
+        f1, m1, f2, m2, max_displacement, dilation_patch, keep
+    )
+    return out
 
 
 def _register_cpp_op() -> None:
@@ -95,8 +100,39 @@ def _register_cpp_op() -> None:
     torch.library.register_autograd(
         "flowdepth_ops::dual_head_product_forward", backward, setup_context=setup_context
     )
+    _register_fused_correlation()
     _dispatch.CPP.register("dual_head_product", _dual_head_product_cpp)
     _dispatch.CPP.register("dual_head_correlation", _dual_head_correlation_cpp)
+
+
+def _register_fused_correlation() -> None:
+    @torch.library.register_fake("flowdepth_ops::dual_head_correlation_forward")
+    def _(f1, m1, f2, m2, max_displacement, dilation_patch, keep_feature_cost):
+        size = 2 * max_displacement + 1
+        shape = (f1.shape[0], size * size, f1.shape[2], f1.shape[3])
+        return f1.new_empty(shape), f1.new_empty(shape if keep_feature_cost else (0,))
+
+    def setup_context(ctx, inputs, output):
+        f1, m1, f2, m2, max_displacement, dilation_patch, keep_feature_cost = inputs
+        feature_cost = output[1] if keep_feature_cost else None
+        ctx.save_for_backward(f1, m1, f2, m2, feature_cost)
+        ctx.args = (max_displacement, dilation_patch)
+
+    def backward(ctx, grad_output, _grad_feature_cost):
+        # d(cf * cm) = cm * d(cf) + cf * d(cm): two correlation backward passes, one per
+        # factor; the mask cost (K channels) is cheap to recompute.
+        f1, m1, f2, m2, feature_cost = ctx.saved_tensors
+        ops = torch.ops.flowdepth_ops
+        if feature_cost is None:
+            feature_cost = ops.correlation_forward(f1, f2, *ctx.args)
+        mask_cost = ops.correlation_forward(m1, m2, *ctx.args)
+        grad_f1, grad_f2 = ops.correlation_backward(grad_output * mask_cost, f1, f2, *ctx.args)
+        grad_m1, grad_m2 = ops.correlation_backward(grad_output * feature_cost, m1, m2, *ctx.args)
+        return grad_f1, grad_m1, grad_f2, grad_m2, None, None, None
+
+    torch.library.register_autograd(
+        "flowdepth_ops::dual_head_correlation_forward", backward, setup_context=setup_context
+    )
 
 
 if _extension.LOADED:

@@ -6,6 +6,8 @@ import pytest
 import torch
 from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, assert_matches_reference, make, use_backend
 
+needs_cpp = pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+
 import flowdepth_ops
 from flowdepth_ops import reference
 
@@ -96,3 +98,37 @@ def test_nan_and_inf_propagate_as_values(backend):
     assert out[0, :, 2, 2].isnan().all()
     assert out[0, 4, 0, 0].isinf()
     assert torch.isfinite(out[0, :, 4, 4]).all()
+
+
+# bfloat16 output rounding is half an ulp (2^-9 relative); float32 accumulation keeps the sum
+# error far below that, while a bfloat16 running sum over C = 196 channels is off by ~3%.
+BFLOAT16_TOLERANCE = {"rtol": 8e-3, "atol": 1e-3}
+
+
+@needs_cpp
+@pytest.mark.parametrize("channels, max_displacement", [(3, 1), (196, 2), (32, 4)])
+def test_bfloat16_matches_float32_reference(channels, max_displacement):
+    f1 = make((2, channels, 6, 19), seed=channels).bfloat16().requires_grad_(True)
+    f2 = make((2, channels, 6, 19), seed=channels + 1).bfloat16().requires_grad_(True)
+    with use_backend("cpp"):
+        out = flowdepth_ops.correlation(f1, f2, max_displacement)
+    assert out.dtype == torch.bfloat16
+    a, b = (t.detach().float().requires_grad_(True) for t in (f1, f2))
+    expected = reference.correlation(a, b, max_displacement)
+    torch.testing.assert_close(out.float(), expected, **BFLOAT16_TOLERANCE)
+    weight = make(out.shape, seed=7).bfloat16()
+    grads = torch.autograd.grad(out, (f1, f2), weight)
+    expected_grads = torch.autograd.grad(expected, (a, b), weight.float())
+    for grad, expected_grad in zip(grads, expected_grads, strict=True):
+        assert grad.dtype == torch.bfloat16
+        torch.testing.assert_close(grad.float(), expected_grad, **BFLOAT16_TOLERANCE)
+
+
+@needs_cpp
+def test_bfloat16_accumulates_in_float32():
+    """1 + 2^-7 summed 256 times: a bfloat16 running sum stalls at 256 (mean 1.0)."""
+    f1 = torch.ones(1, 256, 1, 3, dtype=torch.bfloat16)
+    f2 = torch.full((1, 256, 1, 3), 1 + 2**-7, dtype=torch.bfloat16)
+    with use_backend("cpp"):
+        out = flowdepth_ops.correlation(f1, f2, 0)
+    assert torch.equal(out, torch.full_like(out, 1 + 2**-7))

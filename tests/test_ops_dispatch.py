@@ -17,7 +17,7 @@ from ops_samples import (
 )
 
 import flowdepth_ops
-from flowdepth_ops import reference
+from flowdepth_ops import _dispatch, reference
 
 needs_cpp = pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
 
@@ -41,14 +41,24 @@ def test_unknown_backend_name_is_rejected(monkeypatch):
 
 @needs_cpp
 def test_forced_cpp_rejects_half_precision_with_type_error():
+    with use_backend("cpp"), pytest.raises(TypeError, match="float16"):
+        flowdepth_ops.correlation(make((1, 2, 3, 3)).half(), make((1, 2, 3, 3)).half(), 1)
     with use_backend("cpp"), pytest.raises(TypeError, match="bfloat16"):
-        flowdepth_ops.correlation(make((1, 2, 3, 3)).bfloat16(), make((1, 2, 3, 3)).bfloat16(), 1)
+        flowdepth_ops.backward_warp(make((1, 2, 3, 3)).bfloat16(), make((1, 2, 3, 3)).bfloat16())
 
 
-def test_auto_dispatch_falls_back_to_reference_for_bfloat16():
+@needs_cpp
+def test_auto_dispatch_runs_bfloat16_correlation_on_cpp():
+    assert torch.bfloat16 in _dispatch.CPP.dtypes_for("correlation")
+    assert torch.bfloat16 not in _dispatch.CPP.dtypes_for("backward_warp")
     f1, f2 = make((1, 4, 5, 6)).bfloat16(), make((1, 4, 5, 6), seed=1).bfloat16()
+    assert _dispatch.select("correlation", f1, f2) is _dispatch.CPP.implementation("correlation")
+
+
+def test_auto_dispatch_falls_back_to_reference_for_bfloat16_warp():
+    x, flow = make((1, 4, 5, 6)).bfloat16(), make((1, 2, 5, 6), seed=1).bfloat16()
     torch.testing.assert_close(
-        flowdepth_ops.correlation(f1, f2, 1), reference.correlation(f1, f2, 1)
+        flowdepth_ops.backward_warp(x, flow), reference.backward_warp(x, flow)
     )
 
 
@@ -185,6 +195,9 @@ def test_torch_compile_fullgraph_matches_eager():
 
 OPS_FOR_THREADS = {
     "correlation": lambda f1, f2, flow, m1, m2: flowdepth_ops.correlation(f1, f2, 4),
+    "correlation_bfloat16": lambda f1, f2, flow, m1, m2: flowdepth_ops.correlation(
+        f1.bfloat16(), f2.bfloat16(), 3
+    ),
     "correlation_dilated": lambda f1, f2, flow, m1, m2: flowdepth_ops.correlation(f1, f2, 2, 2),
     "warp_zeros": lambda f1, f2, flow, m1, m2: flowdepth_ops.backward_warp(f2, flow, "zeros"),
     "warp_border": lambda f1, f2, flow, m1, m2: flowdepth_ops.backward_warp(f2, flow, "border"),

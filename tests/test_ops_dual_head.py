@@ -90,6 +90,42 @@ def test_dual_head_correlation_gradcheck_float64(backend):
     )
 
 
+@pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+def test_cpp_dual_head_correlation_is_one_fused_op():
+    """One kernel call: no dual_head_product, no separate correlation passes or multiply."""
+    f1, f2 = make((1, 8, 6, 7), seed=1), make((1, 8, 6, 7), seed=2)
+    m1, m2 = make_masks((1, 2, 6, 7), seed=3), make_masks((1, 2, 6, 7), seed=4)
+    with use_backend("cpp"), torch.profiler.profile() as profile:
+        flowdepth_ops.dual_head_correlation(f1, m1, f2, m2, 2)
+    names = {event.name for event in profile.events()}
+    assert "flowdepth_ops::dual_head_correlation_forward" in names
+    assert not names & {
+        "flowdepth_ops::dual_head_product_forward",
+        "flowdepth_ops::correlation_forward",
+        "aten::mul",
+    }
+
+
+@pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+@pytest.mark.parametrize("keep_feature_cost", [True, False])
+def test_cpp_fused_op_gradcheck_with_and_without_saved_feature_cost(keep_feature_cost):
+    f1, f2 = (make((1, 3, 4, 6), dtype=torch.float64, seed=s, requires_grad=True) for s in (1, 2))
+    m1, m2 = (
+        make_masks((1, 2, 4, 6), dtype=torch.float64, seed=s, requires_grad=True) for s in (3, 4)
+    )
+
+    def fused(a, b, c, d):
+        out, feature_cost = torch.ops.flowdepth_ops.dual_head_correlation_forward(
+            a, b, c, d, 1, 2, keep_feature_cost
+        )
+        assert feature_cost.numel() == (out.numel() if keep_feature_cost else 0)
+        return out
+
+    assert torch.autograd.gradcheck(fused, (f1, m1, f2, m2), fast_mode=True)
+    out = fused(f1, m1, f2, m2)
+    torch.testing.assert_close(out, reference.dual_head_correlation(f1, m1, f2, m2, 1, 2))
+
+
 def test_warp_correlation_equals_composition(backend):
     f1, f2 = make((2, 4, 6, 8), seed=1), make((2, 4, 6, 8), seed=2)
     flow = make((2, 2, 6, 8), seed=3, scale=2.0)

@@ -13,15 +13,18 @@
 
 namespace flowdepth_ops {
 
-// Checks a (B, C, H, W) float32/float64 CPU tensor.
-inline void check_nchw(const at::Tensor& t, const char* name) {
+// Checks a (B, C, H, W) float32/float64 (or, where allowed, bfloat16) CPU tensor.
+inline void check_nchw(const at::Tensor& t, const char* name, bool allow_bfloat16 = false) {
   TORCH_CHECK_VALUE(t.defined(), name, " must be a tensor, got an undefined tensor");
   TORCH_CHECK_VALUE(t.dim() == 4, name, " must be a 4-D (B, C, H, W) tensor, got shape ",
                     t.sizes());
   TORCH_CHECK_VALUE(t.device().is_cpu(), name, " must be on the CPU for the C++ backend, got ",
                     t.device());
-  TORCH_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, name,
-                   " must be float32 or float64 on the C++ backend, got ", t.scalar_type());
+  const auto dtype = t.scalar_type();
+  TORCH_CHECK_TYPE(dtype == at::kFloat || dtype == at::kDouble ||
+                       (allow_bfloat16 && dtype == at::kBFloat16),
+                   name, " must be float32 or float64", allow_bfloat16 ? " or bfloat16" : "",
+                   " on the C++ backend, got ", dtype);
 }
 
 inline void check_same_dtype(const at::Tensor& a, const char* a_name, const at::Tensor& b,
