@@ -6,10 +6,10 @@ import pytest
 import torch
 from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, assert_matches_reference, make, use_backend
 
-needs_cpp = pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
-
 import flowdepth_ops
 from flowdepth_ops import reference
+
+needs_cpp = pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
 
 
 @pytest.fixture(params=BACKENDS_ON_CPU)
