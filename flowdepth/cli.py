@@ -173,7 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # `train` forwards everything (its own --help included) to flowdepth.train's parser.
+    args, unknown = parser.parse_known_args(argv)
+    if args.command == "train":
+        args.rest = unknown + args.rest
+    elif unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         args.func(args)
     except KeyboardInterrupt:

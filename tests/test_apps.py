@@ -1,0 +1,185 @@
+"""End-to-end tests of the CLI programs: generate, demo, evaluate, predict, params, ablation."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from flowdepth.apps.demo import DemoSettings, run_demo
+from flowdepth.apps.evaluation import evaluate_checkpoint, find_dataset_roots
+from flowdepth.apps.predict import frame_pairs, predict_paths
+from flowdepth.cli import build_parser, main
+from flowdepth.data.flow_io import read_flo
+from flowdepth.data.png import read_png
+
+TINY = DemoSettings(
+    height=64,
+    width=128,
+    sequences=2,
+    frames_per_sequence=5,
+    batch_size=1,
+    steps=(1, 1, 1),
+    panels=1,
+)
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    """One tiny demo run (1 step per stage) shared by the tests below."""
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("demo")
+    result = run_demo(out, settings=TINY)
+    return out, result
+
+
+SUBCOMMANDS = ("generate", "evaluate", "predict", "params", "ablation", "demo", "benchmark")
+
+
+@pytest.mark.parametrize("command", SUBCOMMANDS)
+def test_every_subcommand_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args([command, "--help"])
+    assert exit_info.value.code == 0
+    assert command in capsys.readouterr().out
+
+
+def test_train_help_goes_to_the_trainer(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--help"])
+    assert exit_info.value.code == 0
+    assert "--resume" in capsys.readouterr().out
+
+
+def test_demo_writes_metrics_panels_and_checkpoint(demo_run):
+    out, result = demo_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    for phase in ("before", "after"):
+        for key in ("abs_rel", "a1", "epe", "epe_noc", "fl_all", "params", "fps"):
+            assert np.isfinite(metrics[phase][key]), (phase, key)
+    table = (out / "metrics.md").read_text()
+    assert "untrained" in table and "trained 3 steps" in table
+    panels = sorted(out.glob("panel_*.png"))
+    assert len(panels) == 1
+    panel = read_png(panels[0])
+    assert panel.ndim == 3 and panel.shape[2] == 3 and panel.shape[1] > 5 * TINY.width
+    assert (out / "run" / "checkpoints" / "last.pt").is_file()
+    assert result["checkpoint"].endswith("last.pt")
+
+
+def test_demo_reuses_rendered_data(demo_run, capsys):
+    out, _ = demo_run
+    from flowdepth.apps.demo import prepare_synthetic_data
+
+    before = sorted(p.stat().st_mtime_ns for p in (out / "data").rglob("*.png"))
+    prepare_synthetic_data(out / "data", TINY)
+    assert "already" in capsys.readouterr().out
+    assert sorted(p.stat().st_mtime_ns for p in (out / "data").rglob("*.png")) == before
+
+
+def test_evaluate_checkpoint_matches_demo_metrics(demo_run, tmp_path):
+    out, result = demo_run
+    row = evaluate_checkpoint(result["checkpoint"], out / "data", out_dir=tmp_path)
+    after = json.loads((out / "metrics.json").read_text())["after"]
+    for key in ("abs_rel", "rmse", "a1", "epe", "epe_noc", "fl_all"):
+        assert row[key] == pytest.approx(after[key], rel=1e-4, abs=1e-6), key
+    assert json.loads((tmp_path / "metrics.json").read_text())["epe"] == pytest.approx(row["epe"])
+
+
+def test_predict_pair_and_folder(demo_run, tmp_path):
+    out, result = demo_run
+    images = sorted((out / "data" / "flow" / "training" / "image_2").glob("*.png"))
+    written = predict_paths(
+        [str(images[0]), str(images[1])], result["checkpoint"], tmp_path / "pair"
+    )
+    assert len(written) == 1
+    frame = read_png(images[0])
+    flow = read_flo(f"{written[0]}_flow.flo")
+    assert flow.shape == (*frame.shape[:2], 2) and np.isfinite(flow).all()
+    disp = np.load(f"{written[0]}_disp.npy")
+    assert disp.shape == frame.shape[:2] and (disp > 0).all()
+    assert read_png(f"{written[0]}_flow.png").shape == (*frame.shape[:2], 3)
+    folder = out / "data" / "raw"
+    drive = next(folder.glob("*/*_sync/image_02/data"))
+    assert len(frame_pairs([str(drive)])) == TINY.frames_per_sequence - 1
+
+
+def test_find_dataset_roots_rejects_unknown_folder(tmp_path):
+    with pytest.raises(FileNotFoundError, match="neither a KITTI-raw tree"):
+        find_dataset_roots(tmp_path)
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "flowdepth.cli",
+            "predict",
+            str(tmp_path / "missing.png"),
+            str(tmp_path / "b.png"),
+            "--checkpoint",
+            "x.pt",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0
+    assert "missing.png" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_cli_debug_shows_traceback(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "flowdepth.cli",
+            "--debug",
+            "evaluate",
+            "--checkpoint",
+            str(tmp_path / "none.pt"),
+            "--data",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode != 0 and "Traceback" in result.stderr
+
+
+def test_params_prints_every_variant(capsys):
+    assert main(["params"]) == 0
+    out = capsys.readouterr().out
+    for variant, paper in (("I", "19.97"), ("IV", "19.00"), ("VI", "19.55")):
+        assert f"| {variant} |" in out and paper in out
+
+
+def test_generate_command(tmp_path, capsys):
+    code = main(
+        [
+            "generate",
+            "--out",
+            str(tmp_path),
+            "--sequences",
+            "2",
+            "--frames",
+            "4",
+            "--height",
+            "32",
+            "--width",
+            "64",
+        ]
+    )
+    assert code == 0
+    assert "wrote 8 frames" in capsys.readouterr().out
+    roots = find_dataset_roots(tmp_path)
+    assert roots.raw is not None and roots.flow is not None
