@@ -1,9 +1,18 @@
-"""Inference speed of FlowDepthNet variants I, V, VI on CPU (2 threads), beside the paper's GPU FPS.
+"""Speed of FlowDepthNet variants I, V, VI on CPU: inference FPS, time shares, peak RSS, training step.
 
-Run: ``pytest benchmarks/bench_model.py --benchmark-only``. Each case records in the JSON's
-``extra_info``: FPS, the share of the forward spent inside flowdepth_ops (correlation, warps,
-dual-head products; timed by wrapping the functions the model calls), threads, backend, CPU
-and torch version. Denormals are flushed, as DESIGN §7 asks of CPU timings.
+Run: ``pytest benchmarks/bench_model.py --benchmark-only -s``. Inference cases cover variant x
+size (192x640, 320x1024) x mode x threads (1, 2):
+
+- ``plain``: contiguous layout, ``predict(fast=False)`` (module by module, as trained);
+- ``fast``: channels_last, ``predict`` (stacked estimators, see ``flowdepth.models.stacked``);
+- ``sequence``: like ``fast`` through ``predict_sequence`` over 3 frames (each frame encoded
+  once), time per pair.
+
+Every case records FPS (median and best round, wall clock), the CPU time per pair, and the share
+of the forward spent in flowdepth_ops and in convolutions, timed by wrapping the functions (the
+profiler's per-op overhead inflates small ops). Denormals are flushed (DESIGN §7). On a shared
+machine the wall clock with 2 threads is unreliable; the 1-thread CPU time is the robust number.
+Under ``--benchmark-disable`` (the CI smoke run) every case runs once on a tiny input.
 """
 
 from __future__ import annotations
@@ -11,114 +20,259 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-import platform
+import resource
+import statistics
+import subprocess
+import sys
 import time
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 import flowdepth.models.baseline as baseline_module
 import flowdepth.models.exchange as exchange_module
 from flowdepth.models import FlowDepthNet, ModelConfig
 
-THREADS = 2
 SIZES = {"192x640": (192, 640), "320x1024": (320, 1024)}
+SMOKE_SIZE = (64, 128)
 VARIANTS = ("I", "V", "VI")
-# channels_last lets oneDNN skip layout reorders around every conv (DESIGN §7: 1.2-1.9x)
-LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last": torch.channels_last}
-# Table I, GPU, 1024x320 (variant I has no FPS in the paper; III/IV are 11.9)
+MODES = ("plain", "fast", "sequence")
+THREAD_COUNTS = (1, 2)
+SEQUENCE_FRAMES = 3
+# Table I, GPU, 1024x320 (variant I has no FPS in the paper)
 PAPER_FPS = {"II": 12.8, "III": 11.9, "IV": 11.9, "V": 8.1, "VI": 7.7}
 OP_NAMES = ("correlation", "dual_head_correlation", "dual_head_product", "backward_warp",
             "backward_warp_mask")  # fmt: skip
+CONV_NAMES = ("conv2d", "conv_transpose2d")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def cpu_settings():
-    threads = torch.get_num_threads()
-    torch.set_flush_denormal(True)
-    torch.set_num_threads(THREADS)
-    yield
-    torch.set_num_threads(threads)
-    torch.set_flush_denormal(False)
+def smoke(request) -> bool:
+    return bool(request.config.getoption("benchmark_disable", False))
+
+
+def image_size(request, size: str) -> tuple[int, int]:
+    return SMOKE_SIZE if smoke(request) else SIZES[size]
 
 
 @contextlib.contextmanager
-def timed_ops(totals: dict[str, float]):
-    """Wrap the flowdepth_ops functions the model modules imported, adding their wall time."""
-    originals = []
-    for module in (exchange_module, baseline_module):
-        for name in OP_NAMES:
-            if hasattr(module, name):
-                original = getattr(module, name)
-
-                @functools.wraps(original)
-                def wrapper(*args, _original=original, _name=name, **kwargs):
-                    start = time.perf_counter()
-                    result = _original(*args, **kwargs)
-                    totals[_name] = totals.get(_name, 0.0) + time.perf_counter() - start
-                    return result
-
-                originals.append((module, name, original))
-                setattr(module, name, wrapper)
+def cpu_settings(threads: int):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
     try:
         yield
     finally:
-        for module, name, original in originals:
+        torch.set_num_threads(previous)
+        torch.set_flush_denormal(False)
+
+
+@contextlib.contextmanager
+def timed_calls(totals: dict[str, float]):
+    """Wrap the flowdepth_ops functions the model modules imported and ``F.conv2d`` /
+    ``F.conv_transpose2d`` (what ``nn.Conv2d`` and the stacked estimators call), adding each
+    one's wall time to ``totals[name]``."""
+    targets = [(m, n) for m in (exchange_module, baseline_module) for n in OP_NAMES]
+    targets += [(F, n) for n in CONV_NAMES]
+    originals = []
+    for module, name in targets:
+        if not hasattr(module, name):
+            continue
+        original = getattr(module, name)
+
+        @functools.wraps(original)
+        def wrapper(*args, _original=original, _name=name, **kwargs):
+            start = time.perf_counter()
+            result = _original(*args, **kwargs)
+            totals[_name] = totals.get(_name, 0.0) + time.perf_counter() - start
+            return result
+
+        originals.append((module, name, original))
+        setattr(module, name, wrapper)
+    try:
+        yield
+    finally:
+        for module, name, original in reversed(originals):
             setattr(module, name, original)
 
 
-def ops_share(model: FlowDepthNet, images) -> tuple[float, dict[str, float]]:
+def build(variant: str, mode: str) -> FlowDepthNet:
+    torch.manual_seed(0)
+    model = FlowDepthNet(ModelConfig.variant(variant)).eval()
+    if mode != "plain":
+        model = model.to(memory_format=torch.channels_last)
+    return model
+
+
+def make_runner(model: FlowDepthNet, mode: str, height: int, width: int):
+    """A callable running one measured unit, and the number of pairs it predicts."""
+    generator = torch.Generator().manual_seed(0)
+    layout = torch.contiguous_format if mode == "plain" else torch.channels_last
+    frames = [
+        torch.rand(1, 3, height, width, generator=generator).contiguous(memory_format=layout)
+        for _ in range(SEQUENCE_FRAMES)
+    ]
+    if mode == "sequence":
+        return (lambda: model.predict_sequence(frames)[-1]), SEQUENCE_FRAMES - 1
+    return (lambda: model.predict(frames[0], frames[1], fast=mode == "fast")), 1
+
+
+def time_shares(run) -> dict[str, float]:
     totals: dict[str, float] = {}
-    with torch.inference_mode(), timed_ops(totals):
+    with torch.inference_mode(), timed_calls(totals):
         start = time.perf_counter()
-        model.predict(*images)
+        run()
         total = time.perf_counter() - start
-    return sum(totals.values()) / total, {k: round(v / total, 4) for k, v in totals.items()}
+    ops = sum(v for k, v in totals.items() if k in OP_NAMES)
+    convs = sum(v for k, v in totals.items() if k in CONV_NAMES)
+    return {
+        "flowdepth_ops_share": round(ops / total, 4),
+        "conv_share": round(convs / total, 4),
+        "share_by_call": {k: round(v / total, 4) for k, v in sorted(totals.items())},
+    }
 
 
-@pytest.mark.parametrize("layout", list(LAYOUTS))
+@pytest.mark.parametrize("threads", THREAD_COUNTS)
+@pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("size", list(SIZES))
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_inference_fps(benchmark, variant, size, layout):
-    height, width = SIZES[size]
-    torch.manual_seed(0)
-    model = FlowDepthNet(ModelConfig.variant(variant)).eval().to(memory_format=LAYOUTS[layout])
-    generator = torch.Generator().manual_seed(0)
-    images = tuple(
-        torch.rand(1, 3, height, width, generator=generator).contiguous(
-            memory_format=LAYOUTS[layout]
-        )
-        for _ in range(2)
-    )
+def test_inference_fps(benchmark, request, variant, size, mode, threads):
+    if smoke(request) and (size != "192x640" or threads != 1 or variant == "V"):
+        pytest.skip("smoke run: variants I and VI, one tiny size, one thread")
+    height, width = image_size(request, size)
+    model = build(variant, mode)
+    run, pairs = make_runner(model, mode, height, width)
+    wall, cpu = [], []
 
-    def run():
+    def measured():
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
         with torch.inference_mode():
-            return model.predict(*images)
+            out = run()
+        wall.append((time.perf_counter() - start_wall) / pairs)
+        cpu.append((time.process_time() - start_cpu) / pairs)
+        return out
 
-    run()  # warm-up: oneDNN primitive creation for every conv shape
-    out = benchmark.pedantic(run, rounds=3, iterations=1, warmup_rounds=1)
+    with cpu_settings(threads):
+        with torch.inference_mode():
+            run()  # warm-up: oneDNN primitive creation for every conv shape
+        wall.clear(), cpu.clear()
+        out = benchmark.pedantic(measured, rounds=3, iterations=1, warmup_rounds=0)
+        shares = time_shares(run)
     assert tuple(out.flow[0].shape) == (1, 2, height, width)
-    share, per_op = ops_share(model, images)
-    fps = 1.0 / benchmark.stats.stats.mean
-    best_fps = 1.0 / benchmark.stats.stats.min  # the least disturbed round on a shared machine
+    fps = 1.0 / statistics.median(wall)
     benchmark.extra_info.update(
         {
             "variant": variant,
-            "size": size,
-            "layout": layout,
+            "size": f"{height}x{width}",
+            "mode": mode,
+            "threads": threads,
             "fps": round(fps, 3),
-            "best_fps": round(best_fps, 3),
+            "best_fps": round(1.0 / min(wall), 3),
+            "cpu_ms_per_pair": round(1e3 * statistics.median(cpu), 1),
+            "load_average_1min": round(os.getloadavg()[0], 2),
             "paper_gpu_fps": PAPER_FPS.get(variant),
-            "flowdepth_ops_share": round(share, 4),
-            "flowdepth_ops_share_by_op": per_op,
-            "threads": torch.get_num_threads(),
             "backend": os.environ.get("FLOWDEPTH_OPS_BACKEND", "auto"),
-            "cpu": platform.processor() or platform.machine(),
-            "torch": torch.__version__,
+            **shares,
         }
     )
     print(
-        f"\nvariant {variant} {size} {layout}: {fps:.2f} FPS (best round {best_fps:.2f}) on CPU "
-        f"({THREADS} threads), "
-        f"flowdepth_ops {100 * share:.1f}% of forward; paper GPU: {PAPER_FPS.get(variant, '-')}"
+        f"\nvariant {variant} {height}x{width} {mode} {threads} thr: {fps:.2f} FPS "
+        f"(best {1.0 / min(wall):.2f}), CPU {1e3 * statistics.median(cpu):.0f} ms/pair, "
+        f"ops {100 * shares['flowdepth_ops_share']:.1f}%, convs {100 * shares['conv_share']:.1f}%, "
+        f"load {os.getloadavg()[0]:.1f}"
+    )
+
+
+PEAK_RSS_SCRIPT = """
+import resource, sys, torch
+from flowdepth.models import FlowDepthNet, ModelConfig
+variant, mode, height, width = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+torch.set_num_threads(1)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+model = FlowDepthNet(ModelConfig.variant(variant)).eval()
+if mode == "fast":
+    model = model.to(memory_format=torch.channels_last)
+images = [torch.rand(1, 3, height, width) for _ in range(2)]
+with torch.inference_mode():
+    model.predict(*images, fast=mode == "fast")
+print(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+@pytest.mark.parametrize("mode", ["plain", "fast"])
+@pytest.mark.parametrize("size", list(SIZES))
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_peak_rss(benchmark, request, variant, size, mode):
+    """Peak resident memory of one ``predict`` in a fresh process (KiB as Linux reports it)."""
+    if smoke(request) and (size != "192x640" or variant != "VI"):
+        pytest.skip("smoke run: one case")
+    height, width = image_size(request, size)
+    command = [sys.executable, "-c", PEAK_RSS_SCRIPT, variant, mode, str(height), str(width)]
+
+    def measure():
+        done = subprocess.run(command, capture_output=True, text=True, check=True, timeout=600)
+        return [int(v) for v in done.stdout.split()]
+
+    before, peak = benchmark.pedantic(measure, rounds=1, iterations=1)
+    assert peak >= before > 0
+    benchmark.extra_info.update(
+        {
+            "variant": variant,
+            "size": f"{height}x{width}",
+            "mode": mode,
+            "peak_rss_mib": round(peak / 1024, 1),
+            "rss_after_import_mib": round(before / 1024, 1),
+        }
+    )
+    print(f"\nvariant {variant} {height}x{width} {mode}: peak RSS {peak / 1024:.0f} MiB")
+
+
+@pytest.mark.parametrize("threads", THREAD_COUNTS)
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_training_step(benchmark, request, variant, threads):
+    """One training step at 192x640, B=1: ``forward(backward=True)`` (student, and the EMA
+    teacher where present), a loss touching every output, backward, Adam, EMA update. The real
+    photometric losses add to this; the network's part is what is measured."""
+    if smoke(request) and (variant != "VI" or threads != 1):
+        pytest.skip("smoke run: one case")
+    height, width = image_size(request, "192x640")
+    torch.manual_seed(0)
+    model = FlowDepthNet(ModelConfig.variant(variant)).train()
+    parameters = [p for group in model.parameter_groups().values() for p in group]
+    optimiser = torch.optim.Adam(parameters, lr=1e-4)
+    generator = torch.Generator().manual_seed(0)
+    images = [torch.rand(1, 3, height, width, generator=generator) for _ in range(2)]
+    steps = [0]
+
+    def step():
+        out = model(*images, backward=True)
+        tensors = out.disp_t + out.disp_t1 + out.flow + out.flow_backward
+        loss = sum(t.abs().mean() for t in tensors)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        model.update_teacher(steps[0])
+        steps[0] += 1
+        return loss.item()
+
+    with cpu_settings(threads):
+        step()  # warm-up
+        start = time.perf_counter()
+        loss = benchmark.pedantic(step, rounds=2, iterations=1)
+        seconds = (time.perf_counter() - start) / 2
+    assert loss == loss  # finite, not NaN
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    benchmark.extra_info.update(
+        {
+            "variant": variant,
+            "size": f"{height}x{width}",
+            "threads": threads,
+            "step_s": round(seconds, 3),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+            "process_peak_rss_mib": round(peak / 1024, 1),
+        }
+    )
+    print(
+        f"\nvariant {variant} training step {height}x{width} {threads} thr: {seconds:.2f} s "
+        f"(load {os.getloadavg()[0]:.1f})"
     )
