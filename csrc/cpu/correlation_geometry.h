@@ -1,0 +1,22 @@
+// Shapes and index arithmetic of the correlation cost volume, shared by its kernel variants.
+#pragma once
+
+#include <cstdint>
+
+namespace flowdepth_ops {
+
+constexpr int64_t kChannelBlock = 4;
+
+struct CorrelationGeometry {
+  int64_t batch, channels, height, width;
+  int64_t max_displacement, dilation_patch;
+  int64_t size() const { return 2 * max_displacement + 1; }
+  int64_t reach() const { return max_displacement * dilation_patch; }
+  int64_t padded_width() const { return width + 2 * reach(); }
+  int64_t plane() const { return height * width; }
+  // Offset into a padded row of the sample that displacement column j reads for x = 0.
+  int64_t column_offset(int64_t j) const { return reach() + (j - max_displacement) * dilation_patch; }
+  int64_t row_shift(int64_t i) const { return (i - max_displacement) * dilation_patch; }
+};
+
+}  // namespace flowdepth_ops
