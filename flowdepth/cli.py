@@ -137,14 +137,15 @@ def _run_demo(args: argparse.Namespace) -> None:
 
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("benchmark", help="run the op benchmarks and print the table")
-    p.add_argument("--quick", action="store_true")
+    p.add_argument("--quick", action="store_true", help="one short round per case")
+    p.add_argument("-k", dest="select", default=None, help="pytest -k expression to pick cases")
     p.set_defaults(func=_run_benchmark)
 
 
 def _run_benchmark(args: argparse.Namespace) -> None:
     from .apps.benchmark import run_benchmarks
 
-    run_benchmarks(quick=args.quick)
+    run_benchmarks(quick=args.quick, select=args.select)
 
 
 SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
