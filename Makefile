@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.flowdepth-installed
 EXTRAS ?= test,triton
 
-.PHONY: install demo test test-fast bench lint clean
+.PHONY: install demo test test-fast bench asan-test lint clean
 
 $(STAMP): pyproject.toml setup.py $(wildcard csrc/*.cpp csrc/*/*.cpp csrc/*/*.h)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,6 +30,10 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest benchmarks --benchmark-only
+
+# The op tests against an -fsanitize=address,undefined build of the extension (slow).
+asan-test: $(STAMP)
+	PYTHON=$(BIN)/python bash scripts/asan_test.sh
 
 lint:
 	ruff format --check . && ruff check .
