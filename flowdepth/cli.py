@@ -148,6 +148,27 @@ def _run_benchmark(args: argparse.Namespace) -> None:
     run_benchmarks(quick=args.quick, select=args.select)
 
 
+def _add_check_data(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "check-data", help="decode every file of a KITTI-raw / KITTI-2015 tree, list all problems"
+    )
+    p.add_argument(
+        "root", help="dataset root (KITTI raw, KITTI 2015 or `flowdepth generate` output)"
+    )
+    p.set_defaults(func=_run_check_data)
+
+
+def _run_check_data(args: argparse.Namespace) -> None:
+    from .data.check import check_dataset
+
+    problems = check_dataset(args.root)
+    for problem in problems:
+        print(problem)
+    if problems:
+        raise SystemExit(1)
+    print(f"{args.root}: no problems found")
+
+
 SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_generate,
     _add_train,
@@ -157,6 +178,7 @@ SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_ablation,
     _add_demo,
     _add_benchmark,
+    _add_check_data,
 )
 
 
