@@ -6,6 +6,10 @@ isolation would download a separate (multi-GB) torch to compile against.
 Environment switches:
     FLOWDEPTH_OPS_DEBUG=1   -O0 -g and assertions instead of -O3.
     FLOWDEPTH_OPS_NATIVE=1  add -march=native (faster on the build machine, not portable).
+
+The correlation kernels are compiled twice (portable, and AVX2+FMA on x86-64) and picked at run
+time from the CPU's features, so the default build is both portable and fast; setting
+FLOWDEPTH_OPS_CPU_ISA=generic at run time forces the portable variant.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""Shared benchmark settings: the thread count, denormal flushing and run metadata."""
+"""Shared benchmark settings: thread count, denormal flushing, CI smoke mode and run metadata."""
 
 from __future__ import annotations
 
-import platform
+import os
 
 import pytest
 import torch
@@ -10,21 +10,14 @@ import torch
 THREADS = 2
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as info:
-            for line in info:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def pytest_benchmark_update_machine_info(config, machine_info):
+    from bench_ops import cpu_model
+
     import flowdepth_ops
 
     machine_info["cpu_model"] = cpu_model()
+    machine_info["cpu_count"] = os.cpu_count()
+    machine_info["load_average"] = os.getloadavg()
     machine_info["torch_version"] = torch.__version__
     machine_info["torch_threads"] = THREADS
     machine_info["flowdepth_ops_backends"] = {
@@ -34,11 +27,27 @@ def pytest_benchmark_update_machine_info(config, machine_info):
 
 
 @pytest.fixture
-def two_threads():
-    """Runs the benchmark with ``THREADS`` intra-op threads and denormals flushed."""
+def smoke(request) -> bool:
+    """True under ``--benchmark-disable`` (CI): run only a few small cases, once each."""
+    return bool(request.config.getoption("benchmark_disable", False))
+
+
+@pytest.fixture
+def set_threads():
+    """A function that sets the intra-op thread count; restores it (and denormals) afterwards.
+
+    Denormals are flushed while benchmarking so that tiny random products do not hit the slow
+    path on one backend and not the other.
+    """
     threads = torch.get_num_threads()
-    torch.set_num_threads(THREADS)
     torch.set_flush_denormal(True)
-    yield THREADS
+    yield torch.set_num_threads
     torch.set_num_threads(threads)
     torch.set_flush_denormal(False)
+
+
+@pytest.fixture
+def two_threads(set_threads):
+    """Runs the benchmark with ``THREADS`` intra-op threads and denormals flushed."""
+    set_threads(THREADS)
+    return THREADS

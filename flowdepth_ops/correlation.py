@@ -36,7 +36,8 @@ def correlation(
         dilation_patch: int >= 1, pixels between neighbouring displacements.
 
     Returns:
-        (B, D*D, H, W), dtype of ``f1``, contiguous.
+        (B, D*D, H, W), dtype of ``f1``, contiguous. On the C++ backend bfloat16 inputs are
+        summed in float32 and only the result is rounded to bfloat16.
 
     Example:
         >>> import torch, flowdepth_ops

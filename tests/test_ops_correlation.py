@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, assert_matches_reference, make, use_backend
+from ops_samples import (
+    BACKENDS_ON_CPU,
+    CPP_BUILT,
+    assert_matches_reference,
+    make,
+    run_python,
+    use_backend,
+)
 
 import flowdepth_ops
 from flowdepth_ops import reference
@@ -132,3 +139,32 @@ def test_bfloat16_accumulates_in_float32():
     with use_backend("cpp"):
         out = flowdepth_ops.correlation(f1, f2, 0)
     assert torch.equal(out, torch.full_like(out, 1 + 2**-7))
+
+
+@needs_cpp
+def test_portable_kernel_variant_matches_reference():
+    """FLOWDEPTH_OPS_CPU_ISA=generic runs the portable build of the kernels (not AVX2)."""
+    done = run_python(
+        """
+        import torch, flowdepth_ops
+        from flowdepth_ops import reference
+        torch.manual_seed(0)
+        f1, f2 = (torch.randn(2, 6, 7, 21, requires_grad=True) for _ in range(2))
+        m1, m2 = (torch.rand(2, 2, 7, 21, requires_grad=True) for _ in range(2))
+        for fn, ref, args in [
+            (flowdepth_ops.correlation, reference.correlation, (f1, f2, 3)),
+            (flowdepth_ops.dual_head_correlation, reference.dual_head_correlation,
+             (f1, m1, f2, m2, 2, 2)),
+        ]:
+            out, expected = fn(*args), ref(*args)
+            torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
+            weight = torch.randn(out.shape)
+            leaves = [a for a in args if isinstance(a, torch.Tensor)]
+            grads = torch.autograd.grad(out, leaves, weight)
+            for g, e in zip(grads, torch.autograd.grad(expected, leaves, weight)):
+                torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-6)
+        print("ok")
+        """,
+        env={"FLOWDEPTH_OPS_CPU_ISA": "generic"},
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
