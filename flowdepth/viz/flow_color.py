@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..evaluate.flow_metrics import to_hw2
+
 UNKNOWN_FLOW_THRESH = 1e9
 _SEGMENTS = (("RY", 15), ("YG", 6), ("GC", 4), ("CB", 11), ("BM", 13), ("MR", 6))
 
@@ -36,17 +38,6 @@ def make_colorwheel() -> np.ndarray:
 COLORWHEEL = make_colorwheel()
 
 
-def _to_hw2(flow: np.ndarray | torch.Tensor) -> np.ndarray:
-    if isinstance(flow, torch.Tensor):
-        flow = flow.detach().to("cpu", torch.float64).numpy()
-    flow = np.asarray(flow, dtype=np.float64)
-    if flow.ndim == 3 and flow.shape[-1] == 2:
-        return flow
-    if flow.ndim == 3 and flow.shape[0] == 2:
-        return np.moveaxis(flow, 0, -1)
-    raise ValueError(f"flow must have shape (2, H, W) or (H, W, 2), got {tuple(flow.shape)}")
-
-
 def flow_to_color(
     flow: np.ndarray | torch.Tensor,
     max_radius: float | None = None,
@@ -67,7 +58,7 @@ def flow_to_color(
     >>> flow_to_color(np.zeros((2, 1, 1)))[0, 0].tolist()
     [255, 255, 255]
     """
-    f = _to_hw2(flow)
+    f = to_hw2(flow)
     known = np.all(np.isfinite(f) & (np.abs(f) < UNKNOWN_FLOW_THRESH), axis=-1)
     if valid is not None:
         valid = np.asarray(valid, dtype=bool)

@@ -9,9 +9,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..evaluate.flow_metrics import to_hw2
 from ._font import render_text
 from .colormaps import colorize
-from .flow_color import _to_hw2, flow_to_color
+from .flow_color import flow_to_color
 
 # The KITTI devkit's log colormap (log_colormap.h): [low, high) of the normalised error
 # min(EPE / 3 px, EPE / (5 % of |gt|)) and its colour; below 1 is "correct" (blue shades).
@@ -117,7 +118,7 @@ def error_map(
     Returns:
         (H, W, 3) uint8.
     """
-    pred, gt = _to_hw2(pred_flow), _to_hw2(gt_flow)
+    pred, gt = to_hw2(pred_flow), to_hw2(gt_flow)
     if pred.shape != gt.shape:
         raise ValueError(f"pred_flow has shape {pred.shape[:2]} but gt_flow {gt.shape[:2]} (H, W)")
     valid = np.asarray(valid, dtype=bool)
@@ -243,7 +244,7 @@ def prediction_panel(
     labels = ["image", "disparity"]
     max_radius = None
     if gt_flow is not None:
-        gt = _to_hw2(gt_flow)
+        gt = to_hw2(gt_flow)
         gt_valid = np.ones(gt.shape[:2], bool) if gt_valid is None else np.asarray(gt_valid, bool)
         magnitude = np.linalg.norm(gt, axis=-1)[gt_valid]
         max_radius = float(magnitude.max()) if magnitude.size else None
