@@ -124,7 +124,8 @@ def resize_bilinear(image: np.ndarray, height: int, width: int) -> np.ndarray:
     ].numpy()
 
 
-def _to_numpy_2d(x: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
+def to_numpy_2d(x: np.ndarray | torch.Tensor, name: str = "values") -> np.ndarray:
+    """One (H, W) float64 map from numpy/torch input with optional leading singleton dims."""
     if isinstance(x, torch.Tensor):
         x = x.detach().to("cpu", torch.float64).numpy()
     x = np.asarray(x, dtype=np.float64)
@@ -216,8 +217,8 @@ def evaluate_depth(
         raise ValueError("evaluate_depth needs at least one image")
 
     for index, (pred, gt) in enumerate(zip(pred_list, gt_list, strict=True)):
-        gt = _to_numpy_2d(gt, f"gt_depths[{index}]")
-        pred = _to_numpy_2d(pred, f"pred_disps[{index}]")
+        gt = to_numpy_2d(gt, f"gt_depths[{index}]")
+        pred = to_numpy_2d(pred, f"pred_disps[{index}]")
         if pred_type == "sigmoid_disp":
             disp = sigmoid_to_disp(pred, disp_min_depth, disp_max_depth)
         elif pred_type == "depth":

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..evaluate.depth_metrics import to_numpy_2d
+
 # (position in [0, 1], r, g, b) with r, g, b in [0, 1]; positions are table index / 255.
 _MAGMA_POINTS = np.array(
     [
@@ -73,19 +75,6 @@ def get_lut(name: str) -> np.ndarray:
         raise ValueError(f"unknown colormap {name!r}; choose from {sorted(COLORMAPS)}") from None
 
 
-def _to_2d(values: np.ndarray | torch.Tensor) -> np.ndarray:
-    if isinstance(values, torch.Tensor):
-        values = values.detach().to("cpu", torch.float64).numpy()
-    values = np.asarray(values, dtype=np.float64)
-    while values.ndim > 2 and values.shape[0] == 1:  # leading batch / channel dims
-        values = values[0]
-    if values.ndim != 2:
-        raise ValueError(
-            f"values must be one (H, W) map (singleton dims allowed), got shape {values.shape}"
-        )
-    return values
-
-
 def apply_lut(
     normalised: np.ndarray, lut: np.ndarray, invalid: np.ndarray | None = None
 ) -> np.ndarray:
@@ -122,7 +111,7 @@ def colorize(
     Returns:
         (H, W, 3) uint8 RGB.
     """
-    data = _to_2d(values)
+    data = to_numpy_2d(values)
     lut = get_lut(cmap)
     invalid = ~np.isfinite(data)
     if valid is not None:
@@ -156,7 +145,7 @@ def colorize_signed(
     The range is ``[-limit, limit]``, by default the ``percentile``-th percentile of ``|values|``.
     Returns (H, W, 3) uint8; NaN / inf are black.
     """
-    data = _to_2d(values)
+    data = to_numpy_2d(values)
     invalid = ~np.isfinite(data)
     known = np.abs(data[~invalid])
     if limit is None:
