@@ -23,28 +23,39 @@ find "$WORK/flowdepth_ops" -name '_C*.so' -delete
 find "$WORK/flowdepth_ops" -name '__pycache__' -prune -exec rm -rf {} +
 
 echo "asan_test: building the instrumented extension in $WORK/build"
-"$PYTHON" - "$REPO" "$WORK" <<'PY'
-import shutil, sys, sysconfig
+# A setup script of our own (the repository's setup.py is untouched) so that nothing imports
+# the instrumented library before libasan is preloaded.
+cat > "$WORK/setup_asan.py" <<'PY'
+import os
 from pathlib import Path
-from torch.utils.cpp_extension import load
 
-repo, work = Path(sys.argv[1]), Path(sys.argv[2])
-build = work / "build"
-build.mkdir()
-sanitize = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=undefined"]
-load(
-    name="_C",
-    sources=sorted(str(p) for p in (repo / "csrc").rglob("*.cpp")),
-    extra_include_paths=[str(repo / "csrc")],
-    extra_cflags=["-O1", "-g", "-fopenmp", *sanitize],
-    extra_ldflags=["-fopenmp", *sanitize],
-    build_directory=str(build),
-    is_python_module=False,
-    verbose=False,
+from setuptools import setup
+from torch.utils.cpp_extension import BuildExtension, CppExtension
+
+repo = Path(os.environ["FLOWDEPTH_REPO"])
+sanitize = [
+    "-fsanitize=address,undefined",
+    "-fno-omit-frame-pointer",
+    "-fno-sanitize-recover=undefined",
+]
+setup(
+    name="flowdepth_ops_asan",
+    ext_modules=[
+        CppExtension(
+            name="flowdepth_ops._C",
+            sources=sorted(str(p) for p in (repo / "csrc").rglob("*.cpp")),
+            include_dirs=[str(repo / "csrc")],
+            extra_compile_args={"cxx": ["-O1", "-g", "-fopenmp", *sanitize]},
+            extra_link_args=["-fopenmp", *sanitize],
+        )
+    ],
+    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
 )
-suffix = sysconfig.get_config_var("EXT_SUFFIX")
-shutil.copy(build / "_C.so", work / "flowdepth_ops" / f"_C{suffix}")
 PY
+(cd "$WORK" && FLOWDEPTH_REPO="$REPO" MAX_JOBS="${MAX_JOBS:-2}" "$PYTHON" setup_asan.py -q \
+    build_ext --build-lib "$WORK" --build-temp "$WORK/build" >"$WORK/build.log" 2>&1) ||
+    { cat "$WORK/build.log"; exit 1; }
+ls "$WORK"/flowdepth_ops/_C*.so >/dev/null
 
 LIBASAN="$(gcc -print-file-name=libasan.so)"
 LIBUBSAN="$(gcc -print-file-name=libubsan.so)"
