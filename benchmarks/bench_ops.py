@@ -13,10 +13,10 @@ fresh process, see ``peak_extra_memory``) as bytes and as a ratio to inputs + ou
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -277,8 +277,9 @@ def test_dual_head_correlation(benchmark, two_threads, smoke, case, variant, wit
 def peak_extra_memory(op: str, backend: str, level: str, batch: int) -> dict:
     """Peak memory of one forward+backward beyond the inputs and the incoming gradient.
 
-    Runs in a fresh interpreter (so freed memory of earlier cases cannot hide the peak): the
-    resident-set high-water mark after the call minus the resident set just before it.
+    Runs in a fresh interpreter (so memory cached from earlier cases cannot hide the peak): the
+    resident-set high-water mark (VmHWM, reset just before the call) minus the resident set
+    just before it.
     """
     command = [sys.executable, __file__, "--peak-memory", op, backend, level, str(batch)]
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
@@ -288,9 +289,30 @@ def peak_extra_memory(op: str, backend: str, level: str, batch: int) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as statm:
-        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+def _status_bytes(field: str) -> int:
+    """A ``/proc/self/status`` memory field (``VmRSS``, ``VmHWM``) in bytes."""
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def _release_free_memory() -> None:
+    """glibc ``malloc_trim(0)``: returns freed heap memory to the OS (no-op elsewhere)."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _reset_peak_rss() -> None:
+    """Sets the high-water mark to the current RSS (Linux >= 4.0), else leaves it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as clear_refs:
+            clear_refs.write("5")
+    except OSError:
+        pass
 
 
 def _measure_peak_memory(op: str, backend: str, level: str, batch: int) -> dict:
@@ -300,10 +322,16 @@ def _measure_peak_memory(op: str, backend: str, level: str, batch: int) -> dict:
     f2 = features(level, batch, requires_grad=True, seed=1)
     channels, height, width = LEVELS[level]
     weight = torch.ones(batch, DISPLACEMENTS, height, width)
-    before = _rss_bytes()
+    # Warm up on the same case first (thread pools, per-thread malloc arenas and lazy
+    # initialisation take tens of MB once per process), then hand freed memory back to the
+    # OS so that the measured call has to touch fresh pages for everything it allocates.
+    torch.autograd.grad(impl(f1, f2, MAX_DISPLACEMENT), (f1, f2), weight)
+    _release_free_memory()
+    _reset_peak_rss()
+    before = _status_bytes("VmRSS")
     out = impl(f1, f2, MAX_DISPLACEMENT)
     grads = torch.autograd.grad(out, (f1, f2), weight)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - before
+    peak = _status_bytes("VmHWM") - before
     del grads
     io_bytes = 4 * batch * height * width * (2 * channels + DISPLACEMENTS)
     return {"peak_extra_bytes": peak, "peak_extra_ratio": peak / io_bytes}

@@ -73,7 +73,11 @@ def markdown(data: dict) -> str:
     lines = [
         f"Machine: {machine.get('cpu_model', 'unknown CPU')}, {machine.get('cpu_count', '?')} "
         f"logical CPUs; torch {machine.get('torch_version', '?')}"
-        + (f"; load average at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}" if load else "")
+        + (
+            f"; load average (1/5/15 min) at the end {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}"
+            if load
+            else ""
+        )
         + f"; run {data.get('datetime', '?')}.",
         "",
     ]
