@@ -132,12 +132,6 @@ def test_a_truncated_or_byte_flipped_checkpoint_is_refused_never_accepted(tmp_pa
         assert content_digest(body) == digest, f"flip at {position} accepted with other content"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=IndexError,
-    reason="bug in load_checkpoint: torch.load raises EOFError() with an empty message on a "
-    "0-byte file, and str(error).splitlines()[0] then raises IndexError",
-)
 def test_an_empty_checkpoint_file_is_refused(tmp_path):
     (tmp_path / "empty.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="empty.pt"):

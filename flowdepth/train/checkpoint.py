@@ -109,6 +109,11 @@ def copy_checkpoint(source: str | Path, destination: str | Path) -> Path:
     return destination
 
 
+def _first_line(error: BaseException) -> str:
+    """The first line of an exception's message, or its type name when the message is empty."""
+    return (str(error).splitlines() or [type(error).__name__])[0]
+
+
 def load_checkpoint(path: str | Path, *, expected_variant: str | None = None) -> dict[str, Any]:
     """Load and verify a checkpoint written by :func:`save_checkpoint`.
 
@@ -125,11 +130,11 @@ def load_checkpoint(path: str | Path, *, expected_variant: str | None = None) ->
     except pickle.UnpicklingError as error:
         raise CheckpointError(
             f"checkpoint {path} was refused by torch.load(weights_only=True): it holds objects "
-            f"other than tensors and plain containers ({str(error).splitlines()[0]})"
+            f"other than tensors and plain containers ({_first_line(error)})"
         ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as error:
         raise CheckpointError(
-            f"checkpoint {path} is corrupt or truncated ({str(error).splitlines()[0]})"
+            f"checkpoint {path} is corrupt or truncated ({_first_line(error)})"
         ) from None
     if not isinstance(body, dict) or body.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a flowdepth training checkpoint")
