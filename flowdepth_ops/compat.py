@@ -83,6 +83,13 @@ def _general_path(input1, input2, kernel, patch, stride, padding, dilation, dila
     ]
     batch = input1.shape[0]
     stacked = torch.stack(products, dim=1).reshape(batch * ph_size * pw_size, 1, height, width)
+    # C-style truncation can give an output row whose window reaches past the padded input
+    # (kernel larger than the image with stride > 1); those terms are out of image, i.e. 0.
+    out_h = _output_size(input1.shape[-2], kernel[0], pad_h, stride[0], dilation[0])
+    out_w = _output_size(input1.shape[-1], kernel[1], pad_w, stride[1], dilation[1])
+    need_h = (out_h - 1) * stride[0] + (kernel[0] - 1) * dilation[0] + 1
+    need_w = (out_w - 1) * stride[1] + (kernel[1] - 1) * dilation[1] + 1
+    stacked = F.pad(stacked, (0, max(0, need_w - width), 0, max(0, need_h - height)))
     window = torch.ones((1, 1, *kernel), dtype=input1.dtype, device=input1.device)
     summed = F.conv2d(stacked, window, stride=stride, dilation=dilation)
     return summed.reshape(batch, ph_size, pw_size, *summed.shape[-2:])

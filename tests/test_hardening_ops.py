@@ -274,8 +274,6 @@ def test_child_compat_matches_naive_loops(
     a, b = make(shape, torch.float64, layout, g), make(shape, torch.float64, layout, g)
     args = [as_pair(v) for v in (kernel, patch, stride, padding, dilation, dpatch)]
     k, p, d = args[0], args[3], args[4]
-    if any(-k[i] < shape[2 + i] + 2 * p[i] - ((k[i] - 1) * d[i] + 1) < 0 for i in (0, 1)):
-        return  # window larger than the input but truncated output size 1: see the xfail below
     try:
         ours = spatial_correlation_sample(a, b, kernel, patch, stride, padding, dilation, dpatch)
     except ValueError as error:  # only a window that does not fit the padded input is refused
@@ -288,11 +286,6 @@ def test_child_compat_matches_naive_loops(
 
 
 @in_child
-@pytest.mark.xfail(
-    strict=True,
-    reason="compat bug: kernel larger than the padded input with stride > 1 gives C-truncated "
-    "output size 1 (the package returns it), but _general_path's conv2d raises a RuntimeError",
-)
 def test_child_compat_kernel_larger_than_input_with_stride():
     a = torch.randn(1, 1, 3, 3, dtype=torch.float64)
     ours = spatial_correlation_sample(a, a, kernel_size=4, stride=2)
