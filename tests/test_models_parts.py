@@ -82,10 +82,13 @@ def test_load_torchvision_resnet18(tmp_path):
     conv1 = pair.encoder.conv1.weight
     torch.testing.assert_close(conv1, torch.cat([state["conv1.weight"]] * 2, dim=1) / 2)
     # a pair of identical frames responds like the single frame
-    image = torch.rand(1, 3, 32, 32)
-    single = torch.nn.functional.conv2d(image, state["conv1.weight"], stride=2, padding=3)
-    stacked = torch.nn.functional.conv2d(torch.cat([image, image], 1), conv1, stride=2, padding=3)
-    torch.testing.assert_close(stacked, single, atol=1e-5, rtol=1e-5)
+    # (float64: the halved weights summed over 6 channels round differently in float32)
+    image = torch.rand(1, 3, 32, 32, dtype=torch.float64)
+    single = torch.nn.functional.conv2d(image, state["conv1.weight"].double(), stride=2, padding=3)
+    stacked = torch.nn.functional.conv2d(
+        torch.cat([image, image], 1), conv1.double(), stride=2, padding=3
+    )
+    torch.testing.assert_close(stacked, single, atol=1e-9, rtol=1e-9)
 
 
 def test_load_torchvision_resnet18_names_bad_keys(tmp_path):
