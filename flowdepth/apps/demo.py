@@ -30,8 +30,10 @@ class DemoSettings:
     sequences: int = 4
     frames_per_sequence: int = 24
     batch_size: int = 4
-    steps: tuple[int, int, int] = (150, 150, 50)  # depth, flow, f2d stages
-    learning_rates: tuple[float, float, float] = (1e-4 * 5, 1e-4 * 5, 1e-5 * 5)
+    # ~1.5 / 2.3 / 1.9 s per step on 2 idle cores at 64x192, batch 4: about 8 minutes in all.
+    steps: tuple[int, int, int] = (100, 110, 30)  # depth, flow, f2d stages
+    # 2x the paper's rates (1e-4, 1e-4, 1e-5): the demo trains for minutes, not epochs.
+    learning_rates: tuple[float, float, float] = (2e-4, 2e-4, 2e-5)
     variant: str = "VI"
     seed: int = 0
     panels: int = 3
