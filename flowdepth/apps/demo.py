@@ -163,6 +163,7 @@ def run_demo(
     minutes = (time.perf_counter() - started) / 60
     print()
     print(table)
+    print(f"(zero flow scores EPE {after['zero_flow_epe']:.2f} on the same pairs)")
     print()
     print(f"demo finished in {minutes:.1f} min; outputs in {out}/:")
     print("  metrics.md, metrics.json    before vs after training")

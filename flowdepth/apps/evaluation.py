@@ -54,6 +54,11 @@ def find_dataset_roots(root: str | Path) -> DatasetRoots:
     return DatasetRoots(raw=raw, flow=flow)
 
 
+def model_device(model: torch.nn.Module) -> torch.device:
+    """The device of the model's parameters (inputs are moved there, outputs back to CPU)."""
+    return next(model.parameters()).device
+
+
 def _network_input(image: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """(B, 3, H0, W0) -> (B, 3, height, width), bilinear (area when shrinking a lot)."""
     if image.shape[-2:] == (height, width):
@@ -84,9 +89,9 @@ def evaluate_depth_split(
     disps = []
     for start in range(0, count, batch_size):
         items = [dataset[i] for i in range(start, min(start + batch_size, count))]
-        colors = torch.stack([item["color"] for item in items])  # (B, 2, 3, H, W)
-        out = model.predict(colors[:, 0], colors[:, 1])
-        disps.extend(d[0].numpy() for d in out.disp_t[0].float())
+        colors = torch.stack([item["color"] for item in items]).to(model_device(model))
+        out = model.predict(colors[:, 0], colors[:, 1])  # colors: (B, 2, 3, H, W)
+        disps.extend(d[0].numpy() for d in out.disp_t[0].float().cpu())
     result = evaluate_depth(
         disps, gt_depths[:count], pred_type="sigmoid_disp", median_scaling=median_scaling
     )
@@ -102,37 +107,41 @@ def evaluate_depth_split(
 def evaluate_flow_split(
     model: FlowDepthNet, flow_root: Path, height: int, width: int, *, max_images: int | None = None
 ) -> dict:
-    """KITTI-devkit flow metrics (EPE, EPE-noc, Fl-all) of ``model`` on ``flow_root``."""
+    """KITTI-devkit flow metrics (EPE, EPE-noc, Fl-all) of ``model`` on ``flow_root``, and
+    the EPE of zero flow on the same pixels (``zero_flow_epe``, the baseline to beat)."""
     dataset = KittiFlowDataset(flow_root)
-    metrics = FlowMetrics()
+    device = model_device(model)
+    metrics, zero_flow = FlowMetrics(), FlowMetrics()
     count = len(dataset) if max_images is None else min(max_images, len(dataset))
     for index in range(count):
         item = dataset[index]
         gt_height, gt_width = item["image1"].shape[-2:]
-        image1 = _network_input(item["image1"][None], height, width)
-        image2 = _network_input(item["image2"][None], height, width)
-        flow = model.predict(image1, image2).flow[0][0].float()
+        image1 = _network_input(item["image1"][None].to(device), height, width)
+        image2 = _network_input(item["image2"][None].to(device), height, width)
+        flow = model.predict(image1, image2).flow[0][0].float().cpu()
         flow = resize_flow(flow, gt_height, gt_width)
-        metrics.update(
-            flow,
+        ground_truth = (
             item["flow_occ"],
             item["valid_occ"][0],
             item.get("flow_noc"),
             None if "valid_noc" not in item else item["valid_noc"][0],
         )
+        metrics.update(flow, *ground_truth)
+        zero_flow.update(torch.zeros_like(flow), *ground_truth)
     summary = metrics.compute()
     return {
         "epe": summary["epe"],
         "epe_noc": summary["epe_noc"],
         "fl_all": summary["fl_all"],
+        "zero_flow_epe": zero_flow.compute()["epe"],
         "flow_images": count,
     }
 
 
 def inference_fps(model: FlowDepthNet, height: int, width: int, iters: int = 5) -> float:
     """Frames per second of ``model.predict`` on one random pair at height x width."""
-    image_t = torch.rand(1, 3, height, width)
-    image_t1 = torch.rand(1, 3, height, width)
+    image_t = torch.rand(1, 3, height, width, device=model_device(model))
+    image_t1 = torch.rand(1, 3, height, width, device=model_device(model))
 
     def run() -> None:
         with torch.inference_mode():

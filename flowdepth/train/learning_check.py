@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .config import TrainConfig, load_config
@@ -41,58 +40,18 @@ def evaluate_synthetic(
     """Depth abs rel and flow EPE of ``model`` (in eval mode: the EMA teacher runs).
 
     Args:
-        model: a ``FlowDepthNet``.
+        model: a ``FlowDepthNet`` (on ``device``; inputs follow the model's device).
         data_dir: the synthetic dataset folder (holds ``raw/`` and ``flow/``).
         height, width: network input size (multiples of 32).
 
     Returns:
         ``{"abs_rel", "epe", "epe_noc", "fl_all", "zero_flow_epe"}``.
     """
-    from flowdepth.data.kitti import KittiFlowDataset, KittiRawDataset
-    from flowdepth.evaluate import FlowMetrics, evaluate_depth, resize_flow
+    from flowdepth.apps.evaluation import evaluate_model
 
-    data_dir = Path(data_dir)
-    was_training = model.training
-    model.eval()
-    try:
-        raw = KittiRawDataset(
-            data_dir / "raw",
-            data_dir / "raw" / "splits" / "eigen" / "test_files.txt",
-            height,
-            width,
-            frame_offsets=(0, 1),
-        )
-        disps, gts = [], []
-        for item in raw:
-            color = item["color"].to(device)
-            out = model.predict(color[0:1], color[1:2])
-            disps.append(out.disp_t[0][0, 0].cpu())
-            gts.append(item["depth_gt"][0].numpy())
-        depth = evaluate_depth(disps, gts, pred_type="sigmoid_disp")
-
-        flow_metrics, zero_metrics = FlowMetrics(), FlowMetrics()
-        for item in KittiFlowDataset(data_dir / "flow"):
-            gt_h, gt_w = item["image1"].shape[-2:]
-            pair = [
-                F.interpolate(
-                    item[k][None].to(device), (height, width), mode="bilinear", align_corners=False
-                )
-                for k in ("image1", "image2")
-            ]
-            flow = model.predict(*pair).flow[0][0].cpu()
-            flow = resize_flow(flow, gt_h, gt_w)
-            args = (item["flow_occ"], item["valid_occ"][0], item["flow_noc"], item["valid_noc"][0])
-            flow_metrics.update(flow, *args)
-            zero_metrics.update(torch.zeros_like(flow), *args)
-        flows, zero = flow_metrics.compute(), zero_metrics.compute()
-    finally:
-        model.train(was_training)
+    row = evaluate_model(model, data_dir, height, width, fps_iters=0)
     return {
-        "abs_rel": float(depth.metrics["abs_rel"]),
-        "epe": float(flows["epe"]),
-        "epe_noc": float(flows["epe_noc"]),
-        "fl_all": float(flows["fl_all"]),
-        "zero_flow_epe": float(zero["epe"]),
+        key: float(row[key]) for key in ("abs_rel", "epe", "epe_noc", "fl_all", "zero_flow_epe")
     }
 
 
