@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, use_backend
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -16,3 +17,12 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real sample data not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture(params=BACKENDS_ON_CPU)
+def backend(request):
+    """Each CPU backend of flowdepth_ops in turn, forced for the test (cpp skips when not built)."""
+    if request.param == "cpp" and not CPP_BUILT:
+        pytest.skip("flowdepth_ops._C is not built")
+    with use_backend(request.param):
+        yield request.param

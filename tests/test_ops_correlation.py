@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 from ops_samples import (
-    BACKENDS_ON_CPU,
     CPP_BUILT,
     assert_matches_reference,
     make,
@@ -17,14 +16,6 @@ import flowdepth_ops
 from flowdepth_ops import reference
 
 needs_cpp = pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
-
-
-@pytest.fixture(params=BACKENDS_ON_CPU)
-def backend(request):
-    if request.param == "cpp" and not CPP_BUILT:
-        pytest.skip("flowdepth_ops._C is not built")
-    with use_backend(request.param):
-        yield request.param
 
 
 def check(

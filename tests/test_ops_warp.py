@@ -2,26 +2,16 @@
 
 from __future__ import annotations
 
-import struct
-import zlib
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, assert_matches_reference, make, use_backend
+from ops_samples import assert_matches_reference, make
 
 import flowdepth_ops
+from flowdepth.data import flow_io, png
 from flowdepth_ops import reference
-
-
-@pytest.fixture(params=BACKENDS_ON_CPU)
-def backend(request):
-    if request.param == "cpp" and not CPP_BUILT:
-        pytest.skip("flowdepth_ops._C is not built")
-    with use_backend(request.param):
-        yield request.param
 
 
 def grid_sample_warp(x, flow, padding_mode="zeros"):
@@ -123,86 +113,18 @@ def test_non_finite_flow_does_not_crash(backend, padding_mode):
     assert torch.isfinite(x.grad).all() and torch.isfinite(flow.grad).all()
 
 
-# --- real data: tiny private readers (the data package belongs to another module) ---
+# --- real data, read with the data package's (separately tested) readers ---
 
 
 def read_flo(path: Path) -> torch.Tensor:
     """Middlebury .flo -> (1, 2, H, W) float32; unknown values (> 1e9) become NaN."""
-    raw = path.read_bytes()
-    magic, width, height = struct.unpack("<fii", raw[:12])
-    assert magic == 202021.25, f"{path} is not a .flo file"
-    uv = np.frombuffer(raw[12:], dtype="<f4", count=2 * width * height).reshape(height, width, 2)
-    flow = torch.from_numpy(uv.copy()).permute(2, 0, 1).unsqueeze(0)
+    flow = torch.from_numpy(flow_io.read_flo(path)).permute(2, 0, 1).unsqueeze(0)
     return torch.where(flow.abs() > 1e9, torch.nan, flow)
 
 
-def read_ppm(path: Path) -> torch.Tensor:
-    """Binary P6 PPM (maxval 255) -> (1, 3, H, W) float32 in [0, 1]."""
-    raw = path.read_bytes()
-    fields, pos = [], 0
-    while len(fields) < 4:
-        while raw[pos : pos + 1].isspace():
-            pos += 1
-        if raw[pos : pos + 1] == b"#":
-            pos = raw.index(b"\n", pos)
-            continue
-        end = pos
-        while not raw[end : end + 1].isspace():
-            end += 1
-        fields.append(raw[pos:end])
-        pos = end
-    assert fields[0] == b"P6" and fields[3] == b"255"
-    width, height = int(fields[1]), int(fields[2])
-    pixels = np.frombuffer(raw[pos + 1 : pos + 1 + 3 * width * height], dtype=np.uint8)
-    return (
-        torch.from_numpy(pixels.reshape(height, width, 3).copy()).permute(2, 0, 1).unsqueeze(0)
-        / 255.0
-    )
-
-
-def read_png_rgb8(path: Path) -> torch.Tensor:
-    """8-bit RGB, non-interlaced PNG -> (1, 3, H, W) float32 in [0, 1] (all five row filters)."""
-    raw = path.read_bytes()
-    assert raw[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, idat = 8, b""
-    while pos < len(raw):
-        (length,), kind = struct.unpack(">I", raw[pos : pos + 4]), raw[pos + 4 : pos + 8]
-        body = raw[pos + 8 : pos + 8 + length]
-        if kind == b"IHDR":
-            width, height, depth, color, _, _, interlace = struct.unpack(">IIBBBBB", body)
-            assert (depth, color, interlace) == (8, 2, 0), "only 8-bit RGB non-interlaced PNGs"
-        elif kind == b"IDAT":
-            idat += body
-        pos += 12 + length
-    stride, bpp = 3 * width, 3
-    data = np.frombuffer(zlib.decompress(idat), dtype=np.uint8).reshape(height, stride + 1)
-    rows = np.zeros((height, stride), dtype=np.int32)
-    prior = np.zeros(stride, dtype=np.int32)
-    for y in range(height):
-        kind, line = data[y, 0], data[y, 1:].astype(np.int32)
-        if kind == 0:
-            row = line
-        elif kind == 2:
-            row = (line + prior) & 255
-        elif kind in (1, 3, 4):  # these depend on the reconstructed left neighbour: loop
-            row = np.zeros(stride, dtype=np.int32)
-            for i in range(stride):
-                left = row[i - bpp] if i >= bpp else 0
-                up, up_left = prior[i], (prior[i - bpp] if i >= bpp else 0)
-                if kind == 1:
-                    predictor = left
-                elif kind == 3:
-                    predictor = (left + up) // 2
-                else:
-                    p = left + up - up_left
-                    pa, pb, pc = abs(p - left), abs(p - up), abs(p - up_left)
-                    predictor = left if pa <= pb and pa <= pc else (up if pb <= pc else up_left)
-                row[i] = (line[i] + predictor) & 255
-        else:
-            raise ValueError(f"bad PNG filter {kind}")
-        rows[y], prior = row, row
-    image = torch.from_numpy(rows.astype(np.uint8).reshape(height, width, 3).copy())
-    return image.permute(2, 0, 1).unsqueeze(0) / 255.0
+def read_image(path: Path) -> torch.Tensor:
+    """PNG/PPM frame -> (1, 3, H, W) float32 in [0, 1]."""
+    return torch.from_numpy(png.read_image(path)).permute(2, 0, 1).unsqueeze(0).float() / 255.0
 
 
 PAIRS = {
@@ -222,10 +144,6 @@ PAIRS = {
         "middlebury_rubberwhale/flow10.flo",
     ),
 }
-
-
-def read_image(path: Path) -> torch.Tensor:
-    return read_png_rgb8(path) if path.suffix == ".png" else read_ppm(path)
 
 
 @pytest.mark.parametrize("pair", sorted(PAIRS))
