@@ -133,29 +133,42 @@ def test_bfloat16_accumulates_in_float32():
 
 
 @needs_cpp
-def test_portable_kernel_variant_matches_reference():
-    """FLOWDEPTH_OPS_CPU_ISA=generic runs the portable build of the kernels (not AVX2)."""
+@pytest.mark.parametrize("isa", ["generic", "avx2", "avx512"])
+def test_every_kernel_variant_matches_reference(isa):
+    """FLOWDEPTH_OPS_CPU_ISA caps the kernel build (portable / AVX2 / AVX-512) that runs; each
+    matches the reference in float32, float64 and bfloat16, with several lane-vector tails
+    (widths 21, 37), a patch wider than one register group of columns (max displacement 5 gives
+    11 columns: a group of 9 and one of 2), dilation, and the fused dual-head op. On a CPU
+    without the requested instructions this checks the widest variant it has."""
     done = run_python(
         """
         import torch, flowdepth_ops
         from flowdepth_ops import reference
         torch.manual_seed(0)
+        cases = [((2, 6, 7, 21), 3, 1), ((1, 9, 5, 37), 5, 1), ((1, 4, 9, 23), 2, 3)]
+        for dtype, tol in [(torch.float32, 1e-5), (torch.float64, 1e-12), (torch.bfloat16, 2e-2)]:
+            for shape, md, dp in cases:
+                f1, f2 = (torch.randn(*shape, dtype=dtype, requires_grad=True) for _ in range(2))
+                wide = torch.float64 if dtype == torch.float64 else torch.float32
+                out = flowdepth_ops.correlation(f1, f2, md, dp)
+                expected = reference.correlation(f1.to(wide), f2.to(wide), md, dp)
+                torch.testing.assert_close(out.to(wide), expected, rtol=tol, atol=tol)
+                weight = torch.randn(out.shape, dtype=wide)
+                grads = torch.autograd.grad(out, (f1, f2), weight.to(dtype))
+                expected_grads = torch.autograd.grad(expected, (f1, f2), weight)
+                for g, e in zip(grads, expected_grads):
+                    torch.testing.assert_close(g.to(wide), e.to(wide), rtol=tol, atol=tol)
         f1, f2 = (torch.randn(2, 6, 7, 21, requires_grad=True) for _ in range(2))
         m1, m2 = (torch.rand(2, 2, 7, 21, requires_grad=True) for _ in range(2))
-        for fn, ref, args in [
-            (flowdepth_ops.correlation, reference.correlation, (f1, f2, 3)),
-            (flowdepth_ops.dual_head_correlation, reference.dual_head_correlation,
-             (f1, m1, f2, m2, 2, 2)),
-        ]:
-            out, expected = fn(*args), ref(*args)
-            torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
-            weight = torch.randn(out.shape)
-            leaves = [a for a in args if isinstance(a, torch.Tensor)]
-            grads = torch.autograd.grad(out, leaves, weight)
-            for g, e in zip(grads, torch.autograd.grad(expected, leaves, weight)):
-                torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-6)
+        out = flowdepth_ops.dual_head_correlation(f1, m1, f2, m2, 2, 2)
+        expected = reference.dual_head_correlation(f1, m1, f2, m2, 2, 2)
+        torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
+        weight = torch.randn(out.shape)
+        grads = torch.autograd.grad(out, (f1, m1, f2, m2), weight)
+        for g, e in zip(grads, torch.autograd.grad(expected, (f1, m1, f2, m2), weight)):
+            torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-6)
         print("ok")
         """,
-        env={"FLOWDEPTH_OPS_CPU_ISA": "generic"},
+        env={"FLOWDEPTH_OPS_CPU_ISA": isa},
     )
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]

@@ -15,6 +15,7 @@
 
 #include <ATen/OpMathType.h>
 
+#include <algorithm>
 #include <cstdlib>
 #include <cstring>
 
@@ -25,38 +26,66 @@ namespace flowdepth_ops {
 namespace {
 
 namespace generic {
+constexpr int kVectorBytes = 16;
 #include "correlation_kernels.inc"
 }  // namespace generic
 
 #if defined(__GNUC__) && defined(__x86_64__)
-#define FLOWDEPTH_OPS_HAVE_AVX2 1
+#define FLOWDEPTH_OPS_HAVE_X86_VARIANTS 1
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
 namespace avx2 {
+constexpr int kVectorBytes = 32;
 #include "correlation_kernels.inc"
 }  // namespace avx2
 #pragma GCC pop_options
+
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma")
+namespace avx512 {
+constexpr int kVectorBytes = 64;
+#include "correlation_kernels.inc"
+}  // namespace avx512
+#pragma GCC pop_options
 #endif
 
-// True when the AVX2+FMA variant may run: the CPU has both and FLOWDEPTH_OPS_CPU_ISA is not
-// "generic" (read on every call, for tests and comparisons).
-bool use_avx2() {
-#ifdef FLOWDEPTH_OPS_HAVE_AVX2
-  static const bool supported = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-  const char* isa = std::getenv("FLOWDEPTH_OPS_CPU_ISA");
-  return supported && !(isa != nullptr && std::strcmp(isa, "generic") == 0);
+enum class Isa { kGeneric, kAvx2, kAvx512 };
+
+// The widest kernel variant this CPU runs, capped by FLOWDEPTH_OPS_CPU_ISA ("generic", "avx2"
+// or "avx512"; read on every call, for tests and comparisons).
+Isa kernel_isa() {
+#ifdef FLOWDEPTH_OPS_HAVE_X86_VARIANTS
+  static const Isa supported = [] {
+    if (!__builtin_cpu_supports("avx2") || !__builtin_cpu_supports("fma")) return Isa::kGeneric;
+    const bool avx512 = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+                        __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq");
+    return avx512 ? Isa::kAvx512 : Isa::kAvx2;
+  }();
+  const char* requested = std::getenv("FLOWDEPTH_OPS_CPU_ISA");
+  Isa cap = Isa::kAvx512;
+  if (requested != nullptr && std::strcmp(requested, "generic") == 0) cap = Isa::kGeneric;
+  if (requested != nullptr && std::strcmp(requested, "avx2") == 0) cap = Isa::kAvx2;
+  return std::min(supported, cap);
 #else
-  return false;
+  return Isa::kGeneric;
 #endif
 }
 
-#ifdef FLOWDEPTH_OPS_HAVE_AVX2
-#define FLOWDEPTH_OPS_KERNEL(name, ...) \
-  (use_avx2() ? avx2::name(__VA_ARGS__) : generic::name(__VA_ARGS__))
+#ifdef FLOWDEPTH_OPS_HAVE_X86_VARIANTS
+#define FLOWDEPTH_OPS_KERNEL(name, ...)                  \
+  switch (kernel_isa()) {                                \
+    case Isa::kAvx512:                                   \
+      avx512::name(__VA_ARGS__);                         \
+      break;                                             \
+    case Isa::kAvx2:                                     \
+      avx2::name(__VA_ARGS__);                           \
+      break;                                             \
+    default:                                             \
+      generic::name(__VA_ARGS__);                        \
+  }
 #else
 #define FLOWDEPTH_OPS_KERNEL(name, ...) generic::name(__VA_ARGS__)
 #endif
-
 
 CorrelationGeometry check_correlation_args(const at::Tensor& f1, const at::Tensor& f2,
                                            int64_t max_displacement, int64_t dilation_patch,

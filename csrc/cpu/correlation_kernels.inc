@@ -1,163 +1,231 @@
 // Correlation kernels (forward, fused dual-head forward, both gradients), written once and
-// compiled twice by correlation.cpp: plain (portable x86-64 / any CPU) and, on x86, with
-// AVX2+FMA enabled; the caller picks at run time. Included inside a namespace: no #includes
-// here, everything comes from correlation.cpp.
+// compiled once per instruction set by correlation.cpp (portable, AVX2+FMA, AVX-512); the caller
+// picks at run time. Included inside a namespace that defines kVectorBytes, the width of the
+// lane vectors below. No #includes here: everything comes from correlation.cpp.
 
-// Copies `row` (length W) into the middle of `padded`, or zeros when `row` is null.
+// kVectorBytes / sizeof(T) lanes of T (GCC/Clang vector extension). Loads and stores go through
+// memcpy, so pointers need no alignment; the compiler emits plain unaligned vector moves.
+template <typename T>
+struct Simd {
+  typedef T vec __attribute__((vector_size(kVectorBytes)));
+  static constexpr int64_t lanes = kVectorBytes / sizeof(T);
+};
+template <typename T>
+using Vec = typename Simd<T>::vec;
+
+template <typename T>
+inline Vec<T> load_lanes(const T* p) {
+  Vec<T> v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+
+template <typename T>
+inline void store_lanes(T* p, const Vec<T>& v) {
+  std::memcpy(p, &v, sizeof(v));
+}
+
+// Writes the first n lanes of v to dst, converting to scalar_t (called as write_lanes<acc_t>).
 template <typename acc_t, typename scalar_t>
-void fill_padded_row(acc_t* padded, const scalar_t* row, const CorrelationGeometry& g) {
-  std::fill(padded, padded + g.padded_width(), acc_t(0));
-  if (row != nullptr) std::copy(row, row + g.width, padded + g.reach());
-}
-
-// dst[k][x] += sum_{j < D} a[j][x] * b[k][x + b_offset[j]] for the kChannelBlock channels k and
-// x in [0, W): one load of a[j][x] feeds all the channels, and x runs in chunks of kLanes held
-// in registers across the D terms (j ascending: a fixed summation order).
-constexpr int64_t kLanes = 16;
-
-template <typename scalar_t>
-inline void accumulate_channel_block(scalar_t* const* dst, const scalar_t* const* a,
-                                     const scalar_t* const* b, const int64_t* b_offset,
-                                     int64_t D, int64_t W) {
-  static_assert(kChannelBlock == 4, "the loop below is written for 4 channels");
-  int64_t x0 = 0;
-  for (; x0 + kLanes <= W; x0 += kLanes) {
-    scalar_t s0[kLanes], s1[kLanes], s2[kLanes], s3[kLanes];
-    for (int64_t k = 0; k < kLanes; ++k) {
-      s0[k] = dst[0][x0 + k];
-      s1[k] = dst[1][x0 + k];
-      s2[k] = dst[2][x0 + k];
-      s3[k] = dst[3][x0 + k];
-    }
-    for (int64_t j = 0; j < D; ++j) {
-      const scalar_t* aj = a[j] + x0;
-      const scalar_t* b0 = b[0] + b_offset[j] + x0;
-      const scalar_t* b1 = b[1] + b_offset[j] + x0;
-      const scalar_t* b2 = b[2] + b_offset[j] + x0;
-      const scalar_t* b3 = b[3] + b_offset[j] + x0;
-      for (int64_t k = 0; k < kLanes; ++k) {
-        const scalar_t v = aj[k];
-        s0[k] += v * b0[k];
-        s1[k] += v * b1[k];
-        s2[k] += v * b2[k];
-        s3[k] += v * b3[k];
-      }
-    }
-    for (int64_t k = 0; k < kLanes; ++k) {
-      dst[0][x0 + k] = s0[k];
-      dst[1][x0 + k] = s1[k];
-      dst[2][x0 + k] = s2[k];
-      dst[3][x0 + k] = s3[k];
-    }
-  }
-  for (int64_t x = x0; x < W; ++x) {
-    for (int64_t c = 0; c < kChannelBlock; ++c) {
-      scalar_t sum = dst[c][x];
-      for (int64_t j = 0; j < D; ++j) sum += a[j][x] * b[c][b_offset[j] + x];
-      dst[c][x] = sum;
-    }
-  }
-}
-
-// acc[j*W + x] += sum_{c < C} a[c][x] * f2[b, c, y + dy_i, x + dx_j] for one output row y and
-// one displacement row i. `a` holds the C rows of f1 at y (already in acc_t). Channels are taken
-// kChannelBlock at a time in a fixed order, so the sum order never depends on threading.
-template <typename scalar_t, typename acc_t>
-struct RowCorrelator {
-  const CorrelationGeometry& g;
-  std::vector<acc_t> padded;  // kChannelBlock zero-padded f2 rows
-
-  explicit RowCorrelator(const CorrelationGeometry& geometry)
-      : g(geometry), padded(kChannelBlock * geometry.padded_width()) {}
-
-  void accumulate(acc_t* acc, const acc_t* const* a, const scalar_t* f2b, int64_t y,
-                  int64_t i) {
-    const int64_t D = g.size(), W = g.width, H = g.height, C = g.channels;
-    const int64_t PW = g.padded_width();
-    const int64_t y2 = y + g.row_shift(i);
-    if (y2 < 0 || y2 >= H) {
-      // Every f2 sample is a padding zero: the sums are 0, or NaN where an f1 value is not
-      // finite (as in the zero-padded reference), the same for all D displacements.
-      for (int64_t x = 0; x < W; ++x) {
-        acc_t z = acc_t(0);
-        for (int64_t c = 0; c < C; ++c) z += a[c][x] * acc_t(0);
-        for (int64_t j = 0; j < D; ++j) acc[j * W + x] += z;
-      }
+inline void write_lanes(scalar_t* dst, const Vec<acc_t>& v, int64_t n) {
+  if constexpr (std::is_same_v<scalar_t, acc_t>) {
+    if (n == Simd<acc_t>::lanes) {
+      store_lanes(dst, v);
       return;
     }
-    for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
-      const int64_t nc = std::min(kChannelBlock, C - c0);
-      for (int64_t k = 0; k < nc; ++k) {
-        fill_padded_row(padded.data() + k * PW, f2b + (c0 + k) * g.plane() + y2 * W, g);
-      }
-      for (int64_t j = 0; j < D; ++j) {
-        acc_t* __restrict__ accj = acc + j * W;
-        const acc_t* s0 = padded.data() + g.column_offset(j);
-        if (nc == kChannelBlock) {
-          const acc_t* a0 = a[c0];
-          const acc_t* a1 = a[c0 + 1];
-          const acc_t* a2 = a[c0 + 2];
-          const acc_t* a3 = a[c0 + 3];
-          const acc_t* s1 = s0 + PW;
-          const acc_t* s2 = s1 + PW;
-          const acc_t* s3 = s2 + PW;
-          for (int64_t x = 0; x < W; ++x) {
-            accj[x] += a0[x] * s0[x] + a1[x] * s1[x] + a2[x] * s2[x] + a3[x] * s3[x];
-          }
-        } else {
-          for (int64_t k = 0; k < nc; ++k) {
-            const acc_t* ak = a[c0 + k];
-            const acc_t* sk = s0 + k * PW;
-            for (int64_t x = 0; x < W; ++x) accj[x] += ak[x] * sk[x];
-          }
-        }
-      }
+  }
+  acc_t lanes[Simd<acc_t>::lanes];
+  store_lanes(lanes, v);
+  for (int64_t k = 0; k < n; ++k) dst[k] = scalar_t(lanes[k]);
+}
+
+// dst[0..n) = src[0..n) as acc_t and dst[n..size) = 0. When the types agree and n == size >= L
+// it is whole lane vectors, the last one overlapping the one before: these copies run once per
+// row, channel and lane chunk, on runs of one or two vectors, so loop overhead is what counts.
+template <typename acc_t, typename scalar_t>
+inline void copy_lanes(acc_t* dst, const scalar_t* src, int64_t n, int64_t size) {
+  constexpr int64_t L = Simd<acc_t>::lanes;
+  if constexpr (std::is_same_v<scalar_t, acc_t>) {
+    if (n == size && n >= L) {
+      int64_t t = 0;
+      for (; t + L <= n; t += L) store_lanes(dst + t, load_lanes(src + t));
+      if (t < n) store_lanes(dst + n - L, load_lanes(src + n - L));
+      return;
     }
   }
-};
+  for (int64_t t = 0; t < n; ++t) dst[t] = acc_t(src[t]);
+  for (int64_t t = n; t < size; ++t) dst[t] = acc_t(0);
+}
 
-// Pointers to the C rows of f1 at row y, as acc_t: straight into f1 when scalar_t is acc_t,
-// else converted into `storage` (bfloat16 -> float32 accumulation).
-template <typename scalar_t, typename acc_t>
-void f1_rows(const scalar_t* f1b, int64_t y, const CorrelationGeometry& g,
-             std::vector<acc_t>& storage, std::vector<const acc_t*>& rows) {
-  const int64_t C = g.channels, W = g.width;
-  rows.resize(C);
-  if constexpr (std::is_same_v<scalar_t, acc_t>) {
-    for (int64_t c = 0; c < C; ++c) rows[c] = f1b + c * g.plane() + y * W;
-  } else {
-    storage.resize(C * W);
-    for (int64_t c = 0; c < C; ++c) {
-      const scalar_t* src = f1b + c * g.plane() + y * W;
-      std::copy(src, src + W, storage.data() + c * W);
-      rows[c] = storage.data() + c * W;
-    }
+// Displacement columns whose sums are held in registers at once: PWC-Net's 9 (max displacement
+// 4) in one group. Larger patches run in groups of kColumnGroup.
+constexpr int kColumnGroup = 9;
+
+// sums[j] = sum_c a[c*a_stride ..] * s[c*s_stride + j*dp ..] over one lane vector, j < G.
+// The G partial sums stay in registers while the channels stream by, in ascending order.
+template <int G, typename acc_t>
+inline void correlate_columns(const acc_t* a, int64_t a_stride, const acc_t* s, int64_t s_stride,
+                              int64_t C, int64_t dp, Vec<acc_t>* sums) {
+  Vec<acc_t> acc[G] = {};
+  for (int64_t c = 0; c < C; ++c) {
+    const Vec<acc_t> av = load_lanes(a + c * a_stride);
+    const acc_t* sc = s + c * s_stride;
+    for (int j = 0; j < G; ++j) acc[j] += av * load_lanes(sc + j * dp);
+  }
+  for (int j = 0; j < G; ++j) sums[j] = acc[j];
+}
+
+// Calls body(j0, std::integral_constant<int, G>{}) for the groups of displacement columns
+// j0 .. j0 + G - 1 that cover D columns, so every group size is a compile-time constant.
+template <typename Body>
+inline void for_each_column_group(int64_t D, Body&& body) {
+  int64_t j0 = 0;
+  for (; j0 + kColumnGroup <= D; j0 += kColumnGroup) {
+    body(j0, std::integral_constant<int, kColumnGroup>{});
+  }
+  switch (D - j0) {
+#define FLOWDEPTH_OPS_GROUP_CASE(n) \
+  case n:                           \
+    return body(j0, std::integral_constant<int, n>{});
+    FLOWDEPTH_OPS_GROUP_CASE(1)
+    FLOWDEPTH_OPS_GROUP_CASE(2)
+    FLOWDEPTH_OPS_GROUP_CASE(3)
+    FLOWDEPTH_OPS_GROUP_CASE(4)
+    FLOWDEPTH_OPS_GROUP_CASE(5)
+    FLOWDEPTH_OPS_GROUP_CASE(6)
+    FLOWDEPTH_OPS_GROUP_CASE(7)
+    FLOWDEPTH_OPS_GROUP_CASE(8)
+#undef FLOWDEPTH_OPS_GROUP_CASE
+    default:
+      return;
   }
 }
+
+// f2 row sets a task may keep (in bytes) so that each f2 row is converted once per task.
+constexpr int64_t kRowCacheBytes = int64_t(4) << 20;
+
+// The operands of one output row (b, y) of the cost volume, re-laid out so the channel loop of
+// one lane chunk reads contiguous memory that stays in L1:
+//   f1 chunk q: [c][lanes]            f1[b, c, y, q*L + l]           (zeros beyond W)
+//   f2 chunk q: [c][lanes + 2*reach]  f2[b, c, y2, q*L + t - reach]  (zeros outside the image)
+// so that displacement column j of lane l reads f2 chunk element t = l + j*dilation. Each f2 row
+// is kept in a ring of slots keyed by (b, y2), so consecutive output rows convert it once.
+// Out-of-image samples are real zeros: NaN/Inf in f1 propagate as in the zero-padded reference.
+template <typename scalar_t, typename acc_t>
+class RowCorrelator {
+ public:
+  static constexpr int64_t L = Simd<acc_t>::lanes;
+
+  explicit RowCorrelator(const CorrelationGeometry& geometry)
+      : g_(geometry),
+        chunks_((geometry.width + L - 1) / L),
+        halo_width_(L + 2 * geometry.reach()),
+        f1_chunk_size_(geometry.channels * L),
+        f2_chunk_size_(geometry.channels * halo_width_),
+        f1_(chunks_ * f1_chunk_size_),
+        current_(geometry.size()) {
+    const int64_t row_bytes = chunks_ * f2_chunk_size_ * int64_t(sizeof(acc_t));
+    const int64_t span = (geometry.size() - 1) * geometry.dilation_patch + 1;
+    reuse_rows_ = span * row_bytes <= kRowCacheBytes;
+    slots_ = reuse_rows_ ? span : geometry.size();
+    f2_.resize(slots_ * chunks_ * f2_chunk_size_);
+    slot_key_.assign(slots_, -1);
+  }
+
+  // Makes (b, y) the current output row: its f1 row and the D f2 rows it is correlated with.
+  void prepare(const scalar_t* f1, const scalar_t* f2, int64_t b, int64_t y) {
+    const int64_t C = g_.channels, W = g_.width, R = g_.reach();
+    const scalar_t* f1b = f1 + (b * C) * g_.plane() + y * W;
+    for (int64_t c = 0; c < C; ++c) {
+      for (int64_t q = 0; q < chunks_; ++q) {
+        acc_t* dst = f1_.data() + q * f1_chunk_size_ + c * L;
+        copy_lanes(dst, f1b + c * g_.plane() + q * L, std::min(L, W - q * L), L);
+      }
+    }
+    for (int64_t i = 0; i < g_.size(); ++i) {
+      const int64_t y2 = y + g_.row_shift(i);
+      const int64_t key = b * (g_.height + 2 * R) + y2 + R;  // unique per (b, y2), y2 >= -R
+      const int64_t slot = reuse_rows_ ? key % slots_ : i;
+      acc_t* dst = f2_.data() + slot * chunks_ * f2_chunk_size_;
+      if (slot_key_[slot] != key) {
+        const bool inside = y2 >= 0 && y2 < g_.height;
+        load_f2_row(dst, inside ? f2 + (b * C) * g_.plane() + y2 * W : nullptr);
+        slot_key_[slot] = key;
+      }
+      current_[i] = dst;
+    }
+  }
+
+  // Channel sums (not divided by C) of lane chunk q, displacement row i, columns j0 .. j0+G-1.
+  template <int G>
+  void columns(int64_t q, int64_t i, int64_t j0, Vec<acc_t>* sums) const {
+    correlate_columns<G>(f1_.data() + q * f1_chunk_size_, L,
+                      current_[i] + q * f2_chunk_size_ + j0 * g_.dilation_patch, halo_width_,
+                      g_.channels, g_.dilation_patch, sums);
+  }
+
+  int64_t chunks() const { return chunks_; }
+
+ private:
+  // dst[q][c][t] = row_c[q*L + t - reach], zero outside [0, W) or when row is null.
+  void load_f2_row(acc_t* dst, const scalar_t* row) {
+    const int64_t C = g_.channels, W = g_.width, R = g_.reach();
+    if (row == nullptr) {
+      std::fill(dst, dst + chunks_ * f2_chunk_size_, acc_t(0));
+      return;
+    }
+    for (int64_t c = 0; c < C; ++c) {
+      const scalar_t* src = row + c * g_.plane();
+      for (int64_t q = 0; q < chunks_; ++q) {
+        acc_t* out = dst + q * f2_chunk_size_ + c * halo_width_;
+        // Samples t in [lo, hi) are inside the image; the rest of the chunk is padding.
+        const int64_t x0 = q * L - R;
+        if (x0 >= 0 && x0 + halo_width_ <= W) {
+          copy_lanes(out, src + x0, halo_width_, halo_width_);
+          continue;
+        }
+        const int64_t lo = std::clamp<int64_t>(-x0, 0, halo_width_);
+        const int64_t hi = std::clamp<int64_t>(W - x0, lo, halo_width_);
+        std::fill(out, out + lo, acc_t(0));
+        copy_lanes(out + lo, src + x0 + lo, hi - lo, halo_width_ - lo);
+      }
+    }
+  }
+
+  const CorrelationGeometry& g_;
+  int64_t chunks_, halo_width_, f1_chunk_size_, f2_chunk_size_, slots_ = 0;
+  bool reuse_rows_ = false;
+  std::vector<acc_t> f1_, f2_;
+  std::vector<int64_t> slot_key_;
+  std::vector<const acc_t*> current_;
+};
 
 template <typename scalar_t>
 void correlation_forward_kernel(const scalar_t* f1, const scalar_t* f2, scalar_t* out,
                                 const CorrelationGeometry& g) {
   using acc_t = at::opmath_type<scalar_t>;
+  constexpr int64_t L = Simd<acc_t>::lanes;
   const int64_t D = g.size(), W = g.width, H = g.height, C = g.channels;
-  const acc_t norm = acc_t(std::max<int64_t>(C, 1));
+  // A multiply instead of a divide per output: vector divides cost as much as the channel loop.
+  const acc_t scale = acc_t(1) / acc_t(std::max<int64_t>(C, 1));
   const int64_t work = std::max<int64_t>(1, D * D * C * W);
   at::parallel_for(0, g.batch * H, row_grain(work), [&](int64_t begin, int64_t end) {
-    RowCorrelator<scalar_t, acc_t> correlator(g);
-    std::vector<acc_t> acc(D * W), a_storage;
-    std::vector<const acc_t*> a;
+    RowCorrelator<scalar_t, acc_t> rc(g);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
-      f1_rows(f1 + b * C * g.plane(), y, g, a_storage, a);
-      const scalar_t* f2b = f2 + b * C * g.plane();
-      scalar_t* outb = out + b * D * D * g.plane();
+      rc.prepare(f1, f2, b, y);
       for (int64_t i = 0; i < D; ++i) {
-        std::fill(acc.begin(), acc.end(), acc_t(0));
-        correlator.accumulate(acc.data(), a.data(), f2b, y, i);
-        for (int64_t j = 0; j < D; ++j) {
-          scalar_t* dst = outb + (i * D + j) * g.plane() + y * W;
-          const acc_t* accj = acc.data() + j * W;
-          for (int64_t x = 0; x < W; ++x) dst[x] = scalar_t(accj[x] / norm);
+        for (int64_t q = 0; q < rc.chunks(); ++q) {
+          const int64_t n = std::min(L, W - q * L);
+          scalar_t* dst = out + (b * D + i) * D * g.plane() + y * W + q * L;
+          for_each_column_group(D, [&](int64_t j0, auto group) {
+            constexpr int G = decltype(group)::value;
+            Vec<acc_t> sums[G];
+            rc.template columns<G>(q, i, j0, sums);
+            for (int j = 0; j < G; ++j) {
+              write_lanes<acc_t>(dst + (j0 + j) * g.plane(), sums[j] * scale, n);
+            }
+          });
         }
       }
     }
@@ -172,37 +240,85 @@ void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const 
                                   const scalar_t* m2, scalar_t* out, scalar_t* feature_cost,
                                   const CorrelationGeometry& gf, const CorrelationGeometry& gm) {
   using acc_t = at::opmath_type<scalar_t>;
+  constexpr int64_t L = Simd<acc_t>::lanes;
   const int64_t D = gf.size(), W = gf.width, H = gf.height, C = gf.channels, K = gm.channels;
-  const acc_t norm = acc_t(std::max<int64_t>(C, 1)) * acc_t(std::max<int64_t>(K, 1));
-  const acc_t feature_norm = acc_t(std::max<int64_t>(C, 1));
+  const acc_t feature_scale = acc_t(1) / acc_t(std::max<int64_t>(C, 1));
+  const acc_t scale = feature_scale / acc_t(std::max<int64_t>(K, 1));
   const int64_t work = std::max<int64_t>(1, D * D * (C + K) * W);
   at::parallel_for(0, gf.batch * H, row_grain(work), [&](int64_t begin, int64_t end) {
     RowCorrelator<scalar_t, acc_t> features(gf), masks(gm);
-    std::vector<acc_t> acc_f(D * W), acc_m(D * W), fs, ms;
-    std::vector<const acc_t*> a, am;
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
-      f1_rows(f1 + b * C * gf.plane(), y, gf, fs, a);
-      f1_rows(m1 + b * K * gm.plane(), y, gm, ms, am);
+      features.prepare(f1, f2, b, y);
+      masks.prepare(m1, m2, b, y);
       for (int64_t i = 0; i < D; ++i) {
-        std::fill(acc_f.begin(), acc_f.end(), acc_t(0));
-        std::fill(acc_m.begin(), acc_m.end(), acc_t(0));
-        features.accumulate(acc_f.data(), a.data(), f2 + b * C * gf.plane(), y, i);
-        masks.accumulate(acc_m.data(), am.data(), m2 + b * K * gm.plane(), y, i);
-        for (int64_t j = 0; j < D; ++j) {
-          const int64_t offset = (b * D * D + i * D + j) * gf.plane() + y * W;
-          const acc_t* fj = acc_f.data() + j * W;
-          const acc_t* mj = acc_m.data() + j * W;
-          scalar_t* dst = out + offset;
-          for (int64_t x = 0; x < W; ++x) dst[x] = scalar_t(fj[x] * mj[x] / norm);
-          if (feature_cost != nullptr) {
-            scalar_t* fc = feature_cost + offset;
-            for (int64_t x = 0; x < W; ++x) fc[x] = scalar_t(fj[x] / feature_norm);
-          }
+        for (int64_t q = 0; q < features.chunks(); ++q) {
+          const int64_t n = std::min(L, W - q * L);
+          const int64_t offset = (b * D + i) * D * gf.plane() + y * W + q * L;
+          for_each_column_group(D, [&](int64_t j0, auto group) {
+            constexpr int G = decltype(group)::value;
+            Vec<acc_t> feature_sums[G], mask_sums[G];
+            features.template columns<G>(q, i, j0, feature_sums);
+            masks.template columns<G>(q, i, j0, mask_sums);
+            for (int j = 0; j < G; ++j) {
+              const int64_t at = offset + (j0 + j) * gf.plane();
+              write_lanes<acc_t>(out + at, feature_sums[j] * mask_sums[j] * scale, n);
+              if (feature_cost != nullptr) {
+                write_lanes<acc_t>(feature_cost + at, feature_sums[j] * feature_scale, n);
+              }
+            }
+          });
         }
       }
     }
   });
+}
+
+// Copies `row` (length W) into the middle of `padded`, or zeros when `row` is null.
+template <typename scalar_t>
+void fill_padded_row(scalar_t* padded, const scalar_t* row, const CorrelationGeometry& g) {
+  std::fill(padded, padded + g.padded_width(), scalar_t(0));
+  if (row != nullptr) std::copy(row, row + g.width, padded + g.reach());
+}
+
+// dst[k][x] += sum_{j < D} a[j][x] * b[k][x + b_offset[j]] for the kChannelBlock channels k and
+// x in [0, W): one load of a[j][x] feeds all the channels, and two lane vectors of x per channel
+// stay in registers across the D terms (j ascending: a fixed summation order).
+template <typename scalar_t>
+inline void accumulate_channel_block(scalar_t* const* dst, const scalar_t* const* a,
+                                     const scalar_t* const* b, const int64_t* b_offset,
+                                     int64_t D, int64_t W) {
+  static_assert(kChannelBlock == 4, "the loop below is written for 4 channels");
+  using V = Vec<scalar_t>;
+  constexpr int64_t L = Simd<scalar_t>::lanes;
+  int64_t x0 = 0;
+  for (; x0 + 2 * L <= W; x0 += 2 * L) {
+    V s[kChannelBlock][2];
+    for (int k = 0; k < kChannelBlock; ++k) {
+      s[k][0] = load_lanes(dst[k] + x0);
+      s[k][1] = load_lanes(dst[k] + x0 + L);
+    }
+    for (int64_t j = 0; j < D; ++j) {
+      const V a0 = load_lanes(a[j] + x0);
+      const V a1 = load_lanes(a[j] + x0 + L);
+      for (int k = 0; k < kChannelBlock; ++k) {
+        const scalar_t* bk = b[k] + b_offset[j] + x0;
+        s[k][0] += a0 * load_lanes(bk);
+        s[k][1] += a1 * load_lanes(bk + L);
+      }
+    }
+    for (int k = 0; k < kChannelBlock; ++k) {
+      store_lanes(dst[k] + x0, s[k][0]);
+      store_lanes(dst[k] + x0 + L, s[k][1]);
+    }
+  }
+  for (int64_t x = x0; x < W; ++x) {
+    for (int64_t c = 0; c < kChannelBlock; ++c) {
+      scalar_t sum = dst[c][x];
+      for (int64_t j = 0; j < D; ++j) sum += a[j][x] * b[c][b_offset[j] + x];
+      dst[c][x] = sum;
+    }
+  }
 }
 
 // grad_f1[b, c, y, x] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f2[b, c, y + dy_i, x + dx_j]
