@@ -159,3 +159,28 @@ def test_real_flow_reconstructs_first_frame(backend, shared_data, pair):
     error_identity = ((frame2 - frame1).abs() * valid).sum() / valid.sum()
     assert error_warped <= 0.6 * error_identity, (pair, error_warped.item(), error_identity.item())
     torch.testing.assert_close(warped, grid_sample_warp(frame2, flow), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_gradients_over_several_channel_blocks(backend, padding_mode):
+    """19 channels span several backward channel blocks (the last one partial): gradients match
+    the reference and are bitwise identical with 1 and 2 threads."""
+    x = make((2, 19, 9, 13), seed=5)
+    flow = make((2, 2, 9, 13), seed=6, scale=3.0)
+    assert_matches_reference(
+        flowdepth_ops.backward_warp, reference.backward_warp, (x, flow), (padding_mode,)
+    )
+    flow[1, :, 4, 6] = float("nan")
+    grad = make((2, 19, 9, 13), seed=7)
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            xg, fg = x.clone().requires_grad_(True), flow.clone().requires_grad_(True)
+            out = flowdepth_ops.backward_warp(xg, fg, padding_mode)
+            results.append((out, *torch.autograd.grad(out, (xg, fg), grad)))
+    finally:
+        torch.set_num_threads(threads)
+    for single, double in zip(*results, strict=True):
+        torch.testing.assert_close(single, double, rtol=0, atol=0, equal_nan=True)

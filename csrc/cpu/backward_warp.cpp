@@ -5,9 +5,18 @@
 // point into the image first (its derivative is 0 where clamped), "zeros" treats outside
 // pixels as 0. A NaN sample point gives a NaN output, no gradient to x and a zero gradient
 // to the flow (grid_sample itself can crash on NaN grids in border mode).
+//
+// Layout: each sample point becomes a compact Tap (top-left index, fractional parts, inside
+// bitmask); points whose four taps are all inside take a branch-free path. The forward works
+// row by row, one row of taps reused for every channel. The backward stores the taps of the
+// whole batch, then runs one task per (batch, block of channels): it scatters grad_x for its own
+// planes only and gathers those channels' share of grad_flow in the same pass, and the shares
+// are summed over blocks in block order, so results never depend on the thread count.
 #include <torch/library.h>
 
 #include <cmath>
+#include <limits>
+#include <memory>
 #include <string_view>
 #include <vector>
 
@@ -16,63 +25,69 @@
 namespace flowdepth_ops {
 namespace {
 
-// The four bilinear taps of one sample point. Taps outside the image have weight 0 and
-// index 0, so gathers need no branch.
+// One sample point: the index of its top-left tap (y0, x0) in the H*W plane and the
+// fractional parts (fx, fy), from which the bilinear weights (1 - fx, fx) x (1 - fy, fy) and
+// their derivatives are recomputed where needed. The low four flag bits say which of the taps
+// (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1) lie inside the image: only those are
+// ever read, so NaN pixels elsewhere never leak in, and `base` may point outside the plane.
 template <typename scalar_t>
-struct Taps {
-  int64_t index[4];     // (y0, x0), (y0, x1), (y1, x0), (y1, x1) into the H*W plane
-  scalar_t weight[4];   // bilinear weight, 0 for a tap outside the image
-  scalar_t d_dx[4];     // d weight / d sample x (0 outside the image or where clamped)
-  scalar_t d_dy[4];
-  bool inside[4];       // only inside taps are read, so NaN pixels elsewhere never leak in
-  bool is_nan;
+struct Tap {
+  int64_t base;
+  scalar_t fx, fy;
+  uint32_t flags;
 };
 
+constexpr uint32_t kAllInside = 0xF;
+constexpr uint32_t kGradX = 0x10;  // d sample x / d u is 1 (0 where border mode clamps it)
+constexpr uint32_t kGradY = 0x20;
+constexpr uint32_t kNaN = 0x40;
+
 template <typename scalar_t>
-inline scalar_t clamp_coordinate(scalar_t p, int64_t size, scalar_t* grad_scale) {
+inline scalar_t clamp_coordinate(scalar_t p, int64_t size, bool* has_grad) {
   const scalar_t hi = scalar_t(size - 1);
-  if (p <= 0) {
-    *grad_scale = 0;
-    return 0;
-  }
-  if (p >= hi) {
-    *grad_scale = 0;
-    return hi;
-  }
-  *grad_scale = 1;
+  *has_grad = false;
+  if (p <= 0) return 0;
+  if (p >= hi) return hi;
+  *has_grad = true;
   return p;
 }
 
 template <typename scalar_t>
-inline Taps<scalar_t> compute_taps(scalar_t px, scalar_t py, int64_t H, int64_t W, bool border) {
-  Taps<scalar_t> t{};
-  t.is_nan = std::isnan(px) || std::isnan(py);
-  scalar_t gsx = 1, gsy = 1;
-  if (!t.is_nan && border) {
-    px = clamp_coordinate(px, W, &gsx);
-    py = clamp_coordinate(py, H, &gsy);
+inline Tap<scalar_t> make_tap(scalar_t px, scalar_t py, int64_t H, int64_t W, bool border) {
+  Tap<scalar_t> t{0, 0, 0, 0};
+  if (std::isnan(px) || std::isnan(py)) {
+    t.flags = kNaN;
+    return t;
+  }
+  uint32_t grad = kGradX | kGradY;
+  if (border) {
+    bool gx, gy;
+    px = clamp_coordinate(px, W, &gx);
+    py = clamp_coordinate(py, H, &gy);
+    grad = (gx ? kGradX : 0) | (gy ? kGradY : 0);
   }
   // Points beyond one pixel outside the image touch no tap; checking first also keeps the
   // float->int conversion below defined for huge or infinite coordinates.
-  if (t.is_nan || !(px > -1 && px < scalar_t(W) && py > -1 && py < scalar_t(H))) return t;
+  if (!(px > -1 && px < scalar_t(W) && py > -1 && py < scalar_t(H))) return t;
   const scalar_t fx = std::floor(px), fy = std::floor(py);
-  const int64_t x0 = static_cast<int64_t>(fx), y0 = static_cast<int64_t>(fy);
-  const scalar_t wx1 = px - fx, wy1 = py - fy;
-  const scalar_t wx0 = 1 - wx1, wy0 = 1 - wy1;
-  const int64_t xs[4] = {x0, x0 + 1, x0, x0 + 1};
-  const int64_t ys[4] = {y0, y0, y0 + 1, y0 + 1};
-  const scalar_t w[4] = {wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1};
-  const scalar_t ddx[4] = {-wy0, wy0, -wy1, wy1};
-  const scalar_t ddy[4] = {-wx0, -wx1, wx0, wx1};
-  for (int k = 0; k < 4; ++k) {
-    const bool inside = xs[k] >= 0 && xs[k] < W && ys[k] >= 0 && ys[k] < H;
-    t.inside[k] = inside;
-    t.index[k] = inside ? ys[k] * W + xs[k] : 0;
-    t.weight[k] = inside ? w[k] : 0;
-    t.d_dx[k] = inside ? ddx[k] * gsx : 0;
-    t.d_dy[k] = inside ? ddy[k] * gsy : 0;
-  }
+  const int64_t x0 = static_cast<int64_t>(fx), y0 = static_cast<int64_t>(fy);  // >= -1, < W/H
+  const bool left = x0 >= 0, right = x0 + 1 < W, top = y0 >= 0, bottom = y0 + 1 < H;
+  t.base = y0 * W + x0;
+  t.fx = px - fx;
+  t.fy = py - fy;
+  t.flags = grad | uint32_t(top && left) | uint32_t(top && right) << 1 |
+            uint32_t(bottom && left) << 2 | uint32_t(bottom && right) << 3;
   return t;
+}
+
+// Bilinear weights of the four taps, 0 for a tap outside the image.
+template <typename scalar_t>
+inline void tap_weights(const Tap<scalar_t>& t, scalar_t w[4]) {
+  const scalar_t wx0 = 1 - t.fx, wy0 = 1 - t.fy;
+  w[0] = (t.flags & 1) ? wy0 * wx0 : 0;
+  w[1] = (t.flags & 2) ? wy0 * t.fx : 0;
+  w[2] = (t.flags & 4) ? t.fy * wx0 : 0;
+  w[3] = (t.flags & 8) ? t.fy * t.fx : 0;
 }
 
 bool parse_padding_mode(std::string_view padding_mode) {
@@ -95,88 +110,128 @@ void warp_forward_kernel(const scalar_t* x, const scalar_t* flow, scalar_t* out,
                          int64_t C, int64_t H, int64_t W, bool border) {
   const int64_t plane = H * W;
   at::parallel_for(0, B * H, row_grain(4 * C * W), [&](int64_t begin, int64_t end) {
-    std::vector<Taps<scalar_t>> taps(W);
+    std::vector<Tap<scalar_t>> taps(W);
+    std::vector<scalar_t> weights(4 * W);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
       const scalar_t* u = flow + b * 2 * plane + y * W;
       const scalar_t* v = u + plane;
       for (int64_t xi = 0; xi < W; ++xi) {
-        taps[xi] = compute_taps<scalar_t>(scalar_t(xi) + u[xi], scalar_t(y) + v[xi], H, W, border);
+        taps[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], scalar_t(y) + v[xi], H, W, border);
+        tap_weights(taps[xi], &weights[4 * xi]);
       }
       for (int64_t c = 0; c < C; ++c) {
         const scalar_t* src = x + (b * C + c) * plane;
         scalar_t* dst = out + (b * C + c) * plane + y * W;
         for (int64_t xi = 0; xi < W; ++xi) {
           const auto& t = taps[xi];
+          const scalar_t* w = &weights[4 * xi];
+          if ((t.flags & kAllInside) == kAllInside) {
+            const scalar_t* s = src + t.base;
+            dst[xi] = w[0] * s[0] + w[1] * s[1] + w[2] * s[W] + w[3] * s[W + 1];
+            continue;
+          }
+          const int64_t offset[4] = {0, 1, W, W + 1};
           scalar_t value = 0;
           for (int k = 0; k < 4; ++k) {
-            if (t.inside[k]) value += t.weight[k] * src[t.index[k]];
+            if (t.flags >> k & 1) value += w[k] * src[t.base + offset[k]];
           }
-          dst[xi] = t.is_nan ? std::numeric_limits<scalar_t>::quiet_NaN() : value;
+          dst[xi] = (t.flags & kNaN) ? std::numeric_limits<scalar_t>::quiet_NaN() : value;
         }
       }
     }
   });
 }
 
-// Gradients: grad_flow is a gather per pixel (parallel over rows); grad_x is a scatter, done
-// per (b, c) plane by one task in a fixed pixel order, so it is race-free and deterministic.
+// Channels per backward task. Fixed, so the grad_flow sum order never depends on the threads.
+constexpr int64_t kChannelBlock = 8;
+
+// Gradients: the taps of the whole batch first, then one task per (b, block of kChannelBlock
+// channels) visiting every pixel in a fixed order: it alone scatters into its grad_x planes
+// (race-free, deterministic) and gathers its channels' part of grad_flow, which a last pass
+// sums over blocks in block order.
 template <typename scalar_t>
 void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_t* flow,
-                          scalar_t* grad_x, scalar_t* grad_flow, int64_t B, int64_t C, int64_t H,
-                          int64_t W, bool border) {
+                          scalar_t* grad_x, scalar_t* grad_flow, scalar_t* partial, int64_t B,
+                          int64_t C, int64_t H, int64_t W, bool border) {
   const int64_t plane = H * W;
-  std::vector<Taps<scalar_t>> taps(B * plane);
+  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  std::unique_ptr<Tap<scalar_t>[]> taps(new Tap<scalar_t>[B * plane]);
   at::parallel_for(0, B * H, row_grain(16 * W), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
       const scalar_t* u = flow + b * 2 * plane + y * W;
       const scalar_t* v = u + plane;
-      Taps<scalar_t>* trow = taps.data() + row * W;
+      Tap<scalar_t>* trow = taps.get() + row * W;
       for (int64_t xi = 0; xi < W; ++xi) {
-        trow[xi] = compute_taps<scalar_t>(scalar_t(xi) + u[xi], scalar_t(y) + v[xi], H, W, border);
+        trow[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], scalar_t(y) + v[xi], H, W, border);
       }
     }
   });
-  at::parallel_for(0, B * H, row_grain(8 * C * W), [&](int64_t begin, int64_t end) {
-    std::vector<scalar_t> gu(W), gv(W);
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t b = row / H, y = row % H;
-      const Taps<scalar_t>* trow = taps.data() + row * W;
-      std::fill(gu.begin(), gu.end(), scalar_t(0));
-      std::fill(gv.begin(), gv.end(), scalar_t(0));
-      for (int64_t c = 0; c < C; ++c) {
-        const scalar_t* src = x + (b * C + c) * plane;
-        const scalar_t* g = grad + (b * C + c) * plane + y * W;
-        for (int64_t xi = 0; xi < W; ++xi) {
-          const auto& t = trow[xi];
-          scalar_t sx = 0, sy = 0;
-          for (int k = 0; k < 4; ++k) {
-            if (!t.inside[k]) continue;
-            sx += t.d_dx[k] * src[t.index[k]];
-            sy += t.d_dy[k] * src[t.index[k]];
+  at::parallel_for(0, B * blocks, 1, [&](int64_t begin, int64_t end) {
+    std::vector<scalar_t> acc_u(W), acc_v(W);
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t b = task / blocks, block = task % blocks;
+      const int64_t c_begin = block * kChannelBlock;
+      const int64_t c_end = std::min(C, c_begin + kChannelBlock);
+      std::fill(grad_x + (b * C + c_begin) * plane, grad_x + (b * C + c_end) * plane,
+                scalar_t(0));
+      scalar_t* out_u = blocks == 1 ? grad_flow + b * 2 * plane
+                                    : partial + (block * B + b) * 2 * plane;
+      for (int64_t y = 0; y < H; ++y) {
+        const Tap<scalar_t>* trow = taps.get() + b * plane + y * W;
+        std::fill(acc_u.begin(), acc_u.end(), scalar_t(0));
+        std::fill(acc_v.begin(), acc_v.end(), scalar_t(0));
+        for (int64_t c = c_begin; c < c_end; ++c) {
+          const scalar_t* src = x + (b * C + c) * plane;
+          const scalar_t* g = grad + (b * C + c) * plane + y * W;
+          scalar_t* dst = grad_x + (b * C + c) * plane;
+          for (int64_t xi = 0; xi < W; ++xi) {
+            const auto& t = trow[xi];
+            const uint32_t inside = t.flags & kAllInside;
+            if (inside == 0) continue;
+            const scalar_t fx = t.fx, fy = t.fy, wx0 = 1 - fx, wy0 = 1 - fy;
+            const scalar_t gv = g[xi];
+            scalar_t s[4];
+            if (inside == kAllInside) {
+              const scalar_t* p = src + t.base;
+              scalar_t* d = dst + t.base;
+              s[0] = p[0], s[1] = p[1], s[2] = p[W], s[3] = p[W + 1];
+              d[0] += wy0 * wx0 * gv;
+              d[1] += wy0 * fx * gv;
+              d[W] += fy * wx0 * gv;
+              d[W + 1] += fy * fx * gv;
+            } else {
+              const int64_t offset[4] = {0, 1, W, W + 1};
+              const scalar_t w[4] = {wy0 * wx0, wy0 * fx, fy * wx0, fy * fx};
+              for (int k = 0; k < 4; ++k) {
+                const bool in = inside >> k & 1;
+                s[k] = in ? src[t.base + offset[k]] : scalar_t(0);
+                if (in) dst[t.base + offset[k]] += w[k] * gv;
+              }
+            }
+            acc_u[xi] += gv * (wy0 * (s[1] - s[0]) + fy * (s[3] - s[2]));
+            acc_v[xi] += gv * (wx0 * (s[2] - s[0]) + fx * (s[3] - s[1]));
           }
-          gu[xi] += g[xi] * sx;
-          gv[xi] += g[xi] * sy;
+        }
+        scalar_t* du = out_u + y * W;
+        for (int64_t xi = 0; xi < W; ++xi) {
+          const uint32_t flags = trow[xi].flags;
+          du[xi] = acc_u[xi] * scalar_t((flags & kGradX) ? 1 : 0);
+          du[plane + xi] = acc_v[xi] * scalar_t((flags & kGradY) ? 1 : 0);
         }
       }
-      scalar_t* du = grad_flow + b * 2 * plane + y * W;
-      std::copy(gu.begin(), gu.end(), du);
-      std::copy(gv.begin(), gv.end(), du + plane);
     }
   });
-  at::parallel_for(0, B * C, row_grain(4 * plane), [&](int64_t begin, int64_t end) {
-    for (int64_t bc = begin; bc < end; ++bc) {
-      const int64_t b = bc / C;
-      const Taps<scalar_t>* tb = taps.data() + b * plane;
-      const scalar_t* g = grad + bc * plane;
-      scalar_t* dst = grad_x + bc * plane;
-      std::fill(dst, dst + plane, scalar_t(0));
-      for (int64_t p = 0; p < plane; ++p) {
-        const auto& t = tb[p];
-        for (int k = 0; k < 4; ++k) {
-          if (t.inside[k]) dst[t.index[k]] += t.weight[k] * g[p];
-        }
+  if (blocks == 1) return;
+  at::parallel_for(0, B * 2 * H, row_grain(blocks * W), [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {
+      scalar_t* dst = grad_flow + row * W;
+      const scalar_t* part = partial + row * W;
+      std::copy(part, part + W, dst);
+      for (int64_t block = 1; block < blocks; ++block) {
+        const scalar_t* p = part + block * B * 2 * plane;
+        for (int64_t xi = 0; xi < W; ++xi) dst[xi] += p[xi];
       }
     }
   });
@@ -210,14 +265,19 @@ std::tuple<at::Tensor, at::Tensor> backward_warp_backward_cpu(const at::Tensor& 
   const auto go = grad_output.contiguous();
   const auto xc = x.contiguous();
   const auto fc = flow.contiguous();
-  auto grad_x = at::zeros(xc.sizes(), xc.options());
-  auto grad_flow = at::zeros(fc.sizes(), fc.options());
-  if (fc.numel() == 0) return {grad_x, grad_flow};
+  // Every element of both is written by the kernel.
+  auto grad_x = at::empty(xc.sizes(), xc.options());
+  auto grad_flow = at::empty(fc.sizes(), fc.options());
+  if (fc.numel() == 0 || x.size(1) == 0) return {grad_x, grad_flow.zero_()};
+  const int64_t blocks = (x.size(1) + kChannelBlock - 1) / kChannelBlock;
+  auto partial = at::empty({blocks > 1 ? blocks : 0, fc.size(0), 2, fc.size(2), fc.size(3)},
+                           fc.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "backward_warp_backward_cpu", [&] {
     warp_backward_kernel<scalar_t>(go.const_data_ptr<scalar_t>(), xc.const_data_ptr<scalar_t>(),
                                    fc.const_data_ptr<scalar_t>(),
                                    grad_x.mutable_data_ptr<scalar_t>(),
-                                   grad_flow.mutable_data_ptr<scalar_t>(), x.size(0), x.size(1),
+                                   grad_flow.mutable_data_ptr<scalar_t>(),
+                                   partial.mutable_data_ptr<scalar_t>(), x.size(0), x.size(1),
                                    x.size(2), x.size(3), border);
   });
   return {grad_x, grad_flow};
