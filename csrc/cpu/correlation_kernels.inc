@@ -274,11 +274,16 @@ void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const 
   });
 }
 
-// Copies `row` (length W) into the middle of `padded`, or zeros when `row` is null.
+// Writes `row` (length W), or zeros when `row` is null, into the middle of a padded row. The
+// padding on both sides is zeroed once, when the buffer is allocated, and never written.
 template <typename scalar_t>
 void fill_padded_row(scalar_t* padded, const scalar_t* row, const CorrelationGeometry& g) {
-  std::fill(padded, padded + g.padded_width(), scalar_t(0));
-  if (row != nullptr) std::copy(row, row + g.width, padded + g.reach());
+  scalar_t* middle = padded + g.reach();
+  if (row != nullptr) {
+    std::copy(row, row + g.width, middle);
+  } else {
+    std::fill(middle, middle + g.width, scalar_t(0));
+  }
 }
 
 // dst[k][x] += sum_{j < D} a[j][x] * b[k][x + b_offset[j]] for the kChannelBlock channels k and
