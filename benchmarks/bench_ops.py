@@ -341,3 +341,24 @@ if __name__ == "__main__" and len(sys.argv) == 6 and sys.argv[1] == "--peak-memo
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     _, _, op_name, backend_name, level_name, batch_size = sys.argv
     print(json.dumps(_measure_peak_memory(op_name, backend_name, level_name, int(batch_size))))
+
+
+def test_quick_ratios_script_runs(tmp_path, capsys):
+    """``quick_ratios.py`` (the short interleaved re-check) runs and prints its table."""
+    if _dispatch.CPP.implementation("correlation") is None:
+        pytest.skip("flowdepth_ops._C is not built")
+    import quick_ratios
+
+    threads = torch.get_num_threads()
+    try:
+        assert (
+            quick_ratios.main(
+                ["--rounds", "1", "--cases", "L3B1", "--json", str(tmp_path / "q.json")]
+            )
+            == 0
+        )
+    finally:
+        torch.set_num_threads(threads)
+    printed = capsys.readouterr().out
+    assert "| L3 B=1 |" in printed
+    assert len(json.loads((tmp_path / "q.json").read_text())["rows"]) == 1
