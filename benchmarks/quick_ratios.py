@@ -11,6 +11,11 @@ medians and ratios:
 - ``dual_head_correlation`` (K = 2) fused against the C++ correlation of the materialised
   ``dual_head_product``s, forward and forward+backward.
 
+By default each round makes one untimed and five timed calls of a callable before moving on
+(warm caches, like a benchmark loop); ``--block 0`` alternates single calls instead, so every
+call starts with the caches the other callable left (the C++ ops then read their inputs from
+memory: 1.3-1.8x slower at L3/L2 batch 1).
+
 It complements ``bench_ops.py`` (full pytest-benchmark run, every level and backend): use it to
 re-check the ratios on an idle machine.
 """
@@ -34,16 +39,26 @@ CASES = [("L2", 1), ("L3", 1), ("L2", 4), ("L3", 4)]
 MAX_DISPLACEMENT = 4
 
 
+# Calls per callable per round. With 0, each round makes one call of each callable in turn, so
+# every call finds the caches as the other callable left them ("cold"); with N > 0 each round
+# makes one untimed call and N timed calls of a callable before the next one ("warm", like a
+# pytest-benchmark loop, while load changes still hit all callables alike).
+BLOCK = 5
+
+
 def interleaved_medians(functions: dict, rounds: int) -> dict:
-    """Median wall time (s) of each no-argument callable, called in turn for ``rounds`` rounds."""
+    """Median wall time (s) of each no-argument callable, alternating them round by round."""
     for function in functions.values():
         function()
     times = {name: [] for name in functions}
     for _ in range(rounds):
         for name, function in functions.items():
-            start = time.perf_counter()
-            function()
-            times[name].append(time.perf_counter() - start)
+            if BLOCK:
+                function()
+            for _ in range(max(BLOCK, 1)):
+                start = time.perf_counter()
+                function()
+                times[name].append(time.perf_counter() - start)
     return {name: statistics.median(values) for name, values in times.items()}
 
 
@@ -169,11 +184,20 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
+    global BLOCK
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--json", help="also write the raw medians (seconds) here")
+    parser.add_argument(
+        "--block",
+        type=int,
+        default=BLOCK,
+        help="timed calls per callable per round after one untimed call (0: one call each, "
+        "cold caches)",
+    )
     parser.add_argument("--cases", default=",".join(f"{level}B{batch}" for level, batch in CASES))
     args = parser.parse_args(argv)
+    BLOCK = args.block
     if _dispatch.CPP.implementation("correlation") is None:
         raise SystemExit("flowdepth_ops._C is not built")
     wanted = set(args.cases.split(","))
@@ -182,12 +206,17 @@ def main(argv=None) -> int:
     print(markdown(rows))
     print(
         f"\n{cpu_model()}, {os.cpu_count()} CPUs, torch "
-        f"{torch.__version__}, {args.rounds} interleaved rounds, load average "
+        f"{torch.__version__}, {args.rounds} interleaved rounds of "
+        f"{f'{BLOCK} warm calls' if BLOCK else 'one cold call'} each, load average "
         f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}"
     )
     if args.json:
         with open(args.json, "w") as handle:
-            json.dump({"rows": rows, "loadavg": load, "rounds": args.rounds}, handle, indent=1)
+            json.dump(
+                {"rows": rows, "loadavg": load, "rounds": args.rounds, "block": BLOCK},
+                handle,
+                indent=1,
+            )
     return 0
 
 

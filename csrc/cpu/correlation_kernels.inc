@@ -160,8 +160,8 @@ class RowCorrelator {
   template <int G>
   void columns(int64_t q, int64_t i, int64_t j0, Vec<acc_t>* sums) const {
     correlate_columns<G>(f1_.data() + q * f1_chunk_size_, L,
-                      current_[i] + q * f2_chunk_size_ + j0 * g_.dilation_patch, halo_width_,
-                      g_.channels, g_.dilation_patch, sums);
+                         current_[i] + q * f2_chunk_size_ + j0 * g_.dilation_patch, halo_width_,
+                         g_.channels, g_.dilation_patch, sums);
   }
 
   int64_t chunks() const { return chunks_; }
@@ -178,12 +178,12 @@ class RowCorrelator {
       const scalar_t* src = row + c * g_.plane();
       for (int64_t q = 0; q < chunks_; ++q) {
         acc_t* out = dst + q * f2_chunk_size_ + c * halo_width_;
-        // Samples t in [lo, hi) are inside the image; the rest of the chunk is padding.
         const int64_t x0 = q * L - R;
         if (x0 >= 0 && x0 + halo_width_ <= W) {
           copy_lanes(out, src + x0, halo_width_, halo_width_);
           continue;
         }
+        // An edge chunk: samples t in [lo, hi) are inside the image, the rest is padding.
         const int64_t lo = std::clamp<int64_t>(-x0, 0, halo_width_);
         const int64_t hi = std::clamp<int64_t>(W - x0, lo, halo_width_);
         std::fill(out, out + lo, acc_t(0));
