@@ -276,3 +276,17 @@ def test_training_step(benchmark, request, variant, threads):
         f"\nvariant {variant} training step {height}x{width} {threads} thr: {seconds:.2f} s "
         f"(load {os.getloadavg()[0]:.1f})"
     )
+
+
+def test_quick_network_script_runs(capsys):
+    """``quick_network.py`` (variants I and VI side by side) runs and prints its table."""
+    import quick_network
+
+    threads = torch.get_num_threads()
+    try:
+        assert quick_network.main(["--size", "64x128", "--rounds", "1", "--threads", "1"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
+    printed = capsys.readouterr().out
+    assert "| VI sequence |" in printed and "| I plain |" in printed

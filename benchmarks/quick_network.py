@@ -1,0 +1,71 @@
+"""Inference speed of variants I and VI side by side, in one short interleaved run.
+
+``python benchmarks/quick_network.py [--size 320x1024] [--threads 2] [--rounds 5]`` builds
+variants I (separate monodepth2 + PWC-Net) and VI (random Kaiming init, eval mode, denormals
+flushed), and times ``predict(fast=False)`` ("plain"), ``predict(fast=True)`` ("fast") and
+``predict_sequence`` over 4 frames ("sequence", time per pair) at batch 1, calling the six in
+turn each round. It prints medians, FPS and each one's speed relative to variant I.
+``bench_model.py`` has the full grid (variant V, both sizes, time shares, peak RSS, training step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import torch
+from bench_ops import cpu_model
+
+from flowdepth.models import FlowDepthNet, ModelConfig
+
+SEQUENCE_FRAMES = 4
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", default="320x1024", help="HxW, multiples of 32")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=5)
+    args = parser.parse_args(argv)
+    height, width = (int(v) for v in args.size.lower().split("x"))
+    torch.set_flush_denormal(True)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    frames = [torch.rand(1, 3, height, width) for _ in range(SEQUENCE_FRAMES)]
+    pairs = SEQUENCE_FRAMES - 1
+    calls = {}
+    for variant in ("I", "VI"):
+        net = FlowDepthNet(ModelConfig.variant(variant)).eval()
+        calls[f"{variant} plain"] = (lambda n=net: n.predict(*frames[:2], fast=False), 1)
+        calls[f"{variant} fast"] = (lambda n=net: n.predict(*frames[:2], fast=True), 1)
+        calls[f"{variant} sequence"] = (lambda n=net: n.predict_sequence(frames), pairs)
+    times = {name: [] for name in calls}
+    with torch.inference_mode():
+        for function, _ in calls.values():
+            function()
+        for _ in range(args.rounds):
+            for name, (function, per_call) in calls.items():
+                start = time.perf_counter()
+                function()
+                times[name].append((time.perf_counter() - start) / per_call)
+    median = {name: statistics.median(values) for name, values in times.items()}
+    print("| variant / mode | ms per pair | FPS | × I plain | × I fast |")
+    print("|---|---|---|---|---|")
+    for name, seconds in median.items():
+        print(
+            f"| {name} | {1e3 * seconds:.1f} | {1 / seconds:.2f} "
+            f"| {median['I plain'] / seconds:.2f} | {median['I fast'] / seconds:.2f} |"
+        )
+    load = os.getloadavg()
+    print(
+        f"\n{height}x{width}, batch 1, {args.threads} threads, {cpu_model()}, torch "
+        f"{torch.__version__}, {args.rounds} interleaved rounds, load average "
+        f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
