@@ -25,6 +25,9 @@ TORCH_LIBRARY(flowdepth_ops, m) {
         " int dilation_patch) -> (Tensor, Tensor)");
   m.def("dual_head_correlation_forward(Tensor f1, Tensor m1, Tensor f2, Tensor m2,"
         " int max_displacement, int dilation_patch, bool keep_feature_cost) -> (Tensor, Tensor)");
+  m.def("dual_head_correlation_backward(Tensor grad_output, Tensor f1, Tensor m1, Tensor f2,"
+        " Tensor m2, Tensor feature_cost, int max_displacement, int dilation_patch)"
+        " -> (Tensor, Tensor, Tensor, Tensor)");
   m.def("backward_warp_forward(Tensor x, Tensor flow, str padding_mode) -> Tensor");
   m.def("backward_warp_backward(Tensor grad_output, Tensor x, Tensor flow, str padding_mode)"
         " -> (Tensor, Tensor)");

@@ -112,6 +112,10 @@ def _register_fused_correlation() -> None:
         shape = (f1.shape[0], size * size, f1.shape[2], f1.shape[3])
         return f1.new_empty(shape), f1.new_empty(shape if keep_feature_cost else (0,))
 
+    @torch.library.register_fake("flowdepth_ops::dual_head_correlation_backward")
+    def _(grad_output, f1, m1, f2, m2, feature_cost, max_displacement, dilation_patch):
+        return tuple(t.new_empty(t.shape) for t in (f1, m1, f2, m2))
+
     def setup_context(ctx, inputs, output):
         f1, m1, f2, m2, max_displacement, dilation_patch, keep_feature_cost = inputs
         feature_cost = output[1] if keep_feature_cost else None
@@ -119,15 +123,14 @@ def _register_fused_correlation() -> None:
         ctx.args = (max_displacement, dilation_patch)
 
     def backward(ctx, grad_output, _grad_feature_cost):
-        # d(cf * cm) = cm * d(cf) + cf * d(cm): two correlation backward passes, one per
-        # factor; the mask cost (K channels) is cheap to recompute.
+        # d(cf * cm) = cm * d(cf) + cf * d(cm): one C++ op runs both correlation backward passes
+        # with the gradient weighted by the other factor's cost volume as it is read.
         f1, m1, f2, m2, feature_cost = ctx.saved_tensors
-        ops = torch.ops.flowdepth_ops
         if feature_cost is None:
-            feature_cost = ops.correlation_forward(f1, f2, *ctx.args)
-        mask_cost = ops.correlation_forward(m1, m2, *ctx.args)
-        grad_f1, grad_f2 = ops.correlation_backward(grad_output * mask_cost, f1, f2, *ctx.args)
-        grad_m1, grad_m2 = ops.correlation_backward(grad_output * feature_cost, m1, m2, *ctx.args)
+            feature_cost = f1.new_empty(0)
+        grad_f1, grad_m1, grad_f2, grad_m2 = torch.ops.flowdepth_ops.dual_head_correlation_backward(
+            grad_output, f1, m1, f2, m2, feature_cost, *ctx.args
+        )
         return grad_f1, grad_m1, grad_f2, grad_m2, None, None, None
 
     torch.library.register_autograd(

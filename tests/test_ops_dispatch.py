@@ -150,6 +150,11 @@ def test_opcheck_backward_ops(layout):
         ops.backward_warp_backward, (make((2, 3, 5, 6), seed=4), f1, flow, "border")
     )
     torch.library.opcheck(ops.dual_head_product_backward, (make((2, 6, 5, 6), seed=5), f1, masks))
+    grad, masks2 = make((2, 25, 5, 6), seed=6), make_masks((2, 2, 5, 6), layout=layout, seed=7)
+    for feature_cost in (f1.new_empty(0), ops.correlation_forward(f1, f2, 2, 1)):
+        torch.library.opcheck(
+            ops.dual_head_correlation_backward, (grad, f1, masks, f2, masks2, feature_cost, 2, 1)
+        )
 
 
 def all_ops(f1, f2, flow, m1, m2):

@@ -136,3 +136,26 @@ def test_warp_correlation_gradcheck_float64(backend):
     assert torch.autograd.gradcheck(
         lambda a, b, f: flowdepth_ops.warp_correlation(a, b, f, 1), (f1, f2, flow), fast_mode=True
     )
+
+
+@pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+@pytest.mark.parametrize("keep_feature_cost", [True, False])
+def test_cpp_dual_head_backward_equals_weighted_correlation_backward(keep_feature_cost):
+    """The fused backward op equals two plain correlation backwards of the weighted gradient:
+    (grad * mask cost) for the features, (grad * feature cost) for the masks."""
+    ops = torch.ops.flowdepth_ops
+    torch.manual_seed(11)
+    f1, f2 = torch.randn(2, 5, 7, 19, dtype=torch.float64), torch.randn(2, 5, 7, 19).double()
+    m1, m2 = torch.rand(2, 2, 7, 19, dtype=torch.float64), torch.rand(2, 2, 7, 19).double()
+    grad = torch.randn(2, 25, 7, 19, dtype=torch.float64).transpose(2, 3).contiguous()
+    grad = grad.transpose(2, 3)  # non-contiguous incoming gradient
+    feature_cost = ops.correlation_forward(f1, f2, 2, 1)
+    mask_cost = ops.correlation_forward(m1, m2, 2, 1)
+    saved = feature_cost if keep_feature_cost else f1.new_empty(0)
+    grads = ops.dual_head_correlation_backward(grad, f1, m1, f2, m2, saved, 2, 1)
+    grad_f1, grad_f2 = ops.correlation_backward(grad * mask_cost, f1, f2, 2, 1)
+    grad_m1, grad_m2 = ops.correlation_backward(grad * feature_cost, m1, m2, 2, 1)
+    for got, expected in zip(grads, (grad_f1, grad_m1, grad_f2, grad_m2), strict=True):
+        torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="feature_cost must be empty or have shape"):
+        ops.dual_head_correlation_backward(grad, f1, m1, f2, m2, feature_cost[:, :3], 2, 1)

@@ -119,6 +119,26 @@ at::Tensor correlation_forward_cpu(const at::Tensor& f1, const at::Tensor& f2,
   return out;
 }
 
+// (grad_f1, grad_f2) of sum(grad * weight * corr(f1, f2)) for contiguous float32/float64
+// tensors; `weight` is undefined (no weighting) or has the shape of `grad`.
+std::tuple<at::Tensor, at::Tensor> correlation_gradients(const at::Tensor& grad,
+                                                         const at::Tensor& weight,
+                                                         const at::Tensor& f1,
+                                                         const at::Tensor& f2,
+                                                         const CorrelationGeometry& g) {
+  auto grad_f1 = at::empty(f1.sizes(), f1.options());
+  auto grad_f2 = at::empty(f2.sizes(), f2.options());
+  if (grad_f1.numel() == 0) return {grad_f1, grad_f2};
+  AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "correlation_gradients", [&] {
+    const scalar_t* w = weight.defined() ? weight.const_data_ptr<scalar_t>() : nullptr;
+    FLOWDEPTH_OPS_KERNEL(correlation_grad_f1_kernel<scalar_t>, grad.const_data_ptr<scalar_t>(), w,
+                         f2.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), g);
+    FLOWDEPTH_OPS_KERNEL(correlation_grad_f2_kernel<scalar_t>, grad.const_data_ptr<scalar_t>(), w,
+                         f1.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), g);
+  });
+  return {grad_f1, grad_f2};
+}
+
 std::tuple<at::Tensor, at::Tensor> correlation_backward_cpu(const at::Tensor& grad_output,
                                                             const at::Tensor& f1,
                                                             const at::Tensor& f2,
@@ -140,21 +160,8 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cpu(const at::Tensor& gr
                                  f2.to(at::kFloat), max_displacement, dilation_patch);
     return {grad_f1.to(at::kBFloat16), grad_f2.to(at::kBFloat16)};
   }
-  const auto go = grad_output.contiguous();
-  const auto a = f1.contiguous();
-  const auto b = f2.contiguous();
-  auto grad_f1 = at::empty(a.sizes(), a.options());
-  auto grad_f2 = at::empty(b.sizes(), b.options());
-  if (grad_f1.numel() == 0) return {grad_f1, grad_f2};
-  AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "correlation_backward_cpu", [&] {
-    FLOWDEPTH_OPS_KERNEL(correlation_grad_f1_kernel<scalar_t>, go.const_data_ptr<scalar_t>(),
-                                         b.const_data_ptr<scalar_t>(),
-                                         grad_f1.mutable_data_ptr<scalar_t>(), g);
-    FLOWDEPTH_OPS_KERNEL(correlation_grad_f2_kernel<scalar_t>, go.const_data_ptr<scalar_t>(),
-                                         a.const_data_ptr<scalar_t>(),
-                                         grad_f2.mutable_data_ptr<scalar_t>(), g);
-  });
-  return {grad_f1, grad_f2};
+  return correlation_gradients(grad_output.contiguous(), at::Tensor(), f1.contiguous(),
+                               f2.contiguous(), g);
 }
 
 // (out, feature_cost): out = corr(f1, f2) * corr(m1, m2); feature_cost = corr(f1, f2) when
@@ -181,12 +188,47 @@ std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
   return {out, feature_cost};
 }
 
+// Gradients of dual_head_correlation: d(cf * cm) = cm * d(cf) + cf * d(cm), i.e. the correlation
+// backward of (f1, f2) with the gradient weighted by the mask cost volume and that of (m1, m2)
+// weighted by the feature cost volume, the weights applied as the gradient rows are read (no
+// grad * cost temporaries). `feature_cost` is the forward's, or empty to recompute it; the mask
+// cost (K channels) is recomputed.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation_backward_cpu(
+    const at::Tensor& grad_output, const at::Tensor& f1, const at::Tensor& m1,
+    const at::Tensor& f2, const at::Tensor& m2, const at::Tensor& feature_cost,
+    int64_t max_displacement, int64_t dilation_patch) {
+  const auto gf = check_correlation_args(f1, f2, max_displacement, dilation_patch, false);
+  const auto gm = check_correlation_args(m1, m2, max_displacement, dilation_patch, false);
+  check_same_dtype(f1, "f1", m1, "m1");
+  check_same_batch_and_space(f1, "f1", m1, "m1");
+  const std::vector<int64_t> shape{gf.batch, gf.size() * gf.size(), gf.height, gf.width};
+  check_nchw(grad_output, "grad_output");
+  check_same_dtype(f1, "f1", grad_output, "grad_output");
+  TORCH_CHECK_VALUE(grad_output.sizes() == at::IntArrayRef(shape),
+                    "grad_output must have shape (B, D*D, H, W) = ", at::IntArrayRef(shape),
+                    ", got ", grad_output.sizes());
+  const auto a = f1.contiguous(), b = f2.contiguous();
+  const auto ma = m1.contiguous(), mb = m2.contiguous();
+  at::Tensor features_cost = feature_cost.numel() > 0
+                                 ? feature_cost.contiguous()
+                                 : correlation_forward_cpu(a, b, max_displacement, dilation_patch);
+  TORCH_CHECK_VALUE(features_cost.sizes() == at::IntArrayRef(shape),
+                    "feature_cost must be empty or have shape ", at::IntArrayRef(shape), ", got ",
+                    features_cost.sizes());
+  const auto mask_cost = correlation_forward_cpu(ma, mb, max_displacement, dilation_patch);
+  const auto go = grad_output.contiguous();
+  auto [grad_f1, grad_f2] = correlation_gradients(go, mask_cost, a, b, gf);
+  auto [grad_m1, grad_m2] = correlation_gradients(go, features_cost, ma, mb, gm);
+  return {grad_f1, grad_m1, grad_f2, grad_m2};
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(flowdepth_ops, CPU, m) {
   m.impl("correlation_forward", &correlation_forward_cpu);
   m.impl("correlation_backward", &correlation_backward_cpu);
   m.impl("dual_head_correlation_forward", &dual_head_correlation_forward_cpu);
+  m.impl("dual_head_correlation_backward", &dual_head_correlation_backward_cpu);
 }
 
 }  // namespace flowdepth_ops

@@ -286,6 +286,15 @@ void fill_padded_row(scalar_t* padded, const scalar_t* row, const CorrelationGeo
   }
 }
 
+// fill_padded_row of row[x] * weight[x] (weight may be null: the row itself).
+template <typename scalar_t>
+void fill_padded_product(scalar_t* padded, const scalar_t* row, const scalar_t* weight,
+                         const CorrelationGeometry& g) {
+  if (weight == nullptr) return fill_padded_row(padded, row, g);
+  scalar_t* middle = padded + g.reach();
+  for (int64_t x = 0; x < g.width; ++x) middle[x] = row[x] * weight[x];
+}
+
 // dst[k][x] += sum_{j < D} a[j][x] * b[k][x + b_offset[j]] for the kChannelBlock channels k and
 // x in [0, W): one load of a[j][x] feeds all the channels, and two lane vectors of x per channel
 // stay in registers across the D terms (j ascending: a fixed summation order).
@@ -328,9 +337,11 @@ inline void accumulate_channel_block(scalar_t* const* dst, const scalar_t* const
 
 // grad_f1[b, c, y, x] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f2[b, c, y + dy_i, x + dx_j]
 // Channels kChannelBlock at a time; a block's missing channels write to a scratch row.
+// `weight` (null, or the shape of grad) multiplies grad element-wise as it is read: the
+// gradient of sum(grad * weight * out) without forming grad * weight.
 template <typename scalar_t>
-void correlation_grad_f1_kernel(const scalar_t* grad, const scalar_t* f2, scalar_t* grad_f1,
-                                const CorrelationGeometry& g) {
+void correlation_grad_f1_kernel(const scalar_t* grad, const scalar_t* weight, const scalar_t* f2,
+                                scalar_t* grad_f1, const CorrelationGeometry& g) {
   const int64_t D = g.size(), W = g.width, H = g.height, C = g.channels;
   const int64_t PW = g.padded_width();
   const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
@@ -339,17 +350,28 @@ void correlation_grad_f1_kernel(const scalar_t* grad, const scalar_t* f2, scalar
   for (int64_t j = 0; j < D; ++j) b_offset[j] = g.column_offset(j);
   at::parallel_for(0, g.batch * H, row_grain(work), [&](int64_t begin, int64_t end) {
     std::vector<scalar_t> padded(kChannelBlock * PW), scratch(W);
+    std::vector<scalar_t> weighted(weight != nullptr ? D * W : 0);
     std::vector<const scalar_t*> a(D);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
       const scalar_t* gb = grad + b * D * D * g.plane() + y * W;
+      const scalar_t* wb = weight != nullptr ? weight + b * D * D * g.plane() + y * W : nullptr;
       const scalar_t* f2b = f2 + b * C * g.plane();
       scalar_t* gf1b = grad_f1 + b * C * g.plane() + y * W;
       for (int64_t c = 0; c < C; ++c) std::fill(gf1b + c * g.plane(), gf1b + c * g.plane() + W, 0);
       for (int64_t i = 0; i < D; ++i) {
         const int64_t y2 = y + g.row_shift(i);
         const bool inside = y2 >= 0 && y2 < H;
-        for (int64_t j = 0; j < D; ++j) a[j] = gb + (i * D + j) * g.plane();
+        for (int64_t j = 0; j < D; ++j) {
+          const int64_t at = (i * D + j) * g.plane();
+          if (wb == nullptr) {
+            a[j] = gb + at;
+            continue;
+          }
+          scalar_t* product = weighted.data() + j * W;
+          for (int64_t x = 0; x < W; ++x) product[x] = gb[at + x] * wb[at + x];
+          a[j] = product;
+        }
         for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
           scalar_t* dst[kChannelBlock];
           const scalar_t* rows[kChannelBlock];
@@ -374,9 +396,10 @@ void correlation_grad_f1_kernel(const scalar_t* grad, const scalar_t* f2, scalar
 
 // grad_f2[b, c, y2, x2] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f1[b, c, y, x]
 // with (y, x) = (y2 - dy_i, x2 - dx_j) inside the image. Gathered per output row of grad_f2.
+// `weight` as in correlation_grad_f1_kernel.
 template <typename scalar_t>
-void correlation_grad_f2_kernel(const scalar_t* grad, const scalar_t* f1, scalar_t* grad_f2,
-                                const CorrelationGeometry& g) {
+void correlation_grad_f2_kernel(const scalar_t* grad, const scalar_t* weight, const scalar_t* f1,
+                                scalar_t* grad_f2, const CorrelationGeometry& g) {
   const int64_t D = g.size(), W = g.width, H = g.height, C = g.channels;
   const int64_t PW = g.padded_width(), R = g.reach();
   const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
@@ -390,6 +413,7 @@ void correlation_grad_f2_kernel(const scalar_t* grad, const scalar_t* f1, scalar
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y2 = row % H;
       const scalar_t* gb = grad + b * D * D * g.plane();
+      const scalar_t* wb = weight != nullptr ? weight + b * D * D * g.plane() : nullptr;
       const scalar_t* f1b = f1 + b * C * g.plane();
       scalar_t* gf2b = grad_f2 + b * C * g.plane() + y2 * W;
       for (int64_t c = 0; c < C; ++c) std::fill(gf2b + c * g.plane(), gf2b + c * g.plane() + W, 0);
@@ -397,7 +421,9 @@ void correlation_grad_f2_kernel(const scalar_t* grad, const scalar_t* f1, scalar
         const int64_t y = y2 - g.row_shift(i);
         if (y < 0 || y >= H) continue;
         for (int64_t j = 0; j < D; ++j) {
-          fill_padded_row(grad_rows.data() + j * PW, gb + (i * D + j) * g.plane() + y * W, g);
+          const int64_t at = (i * D + j) * g.plane() + y * W;
+          fill_padded_product(grad_rows.data() + j * PW, gb + at,
+                              wb != nullptr ? wb + at : nullptr, g);
           a[j] = grad_rows.data() + j * PW + offset[j];
         }
         for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
