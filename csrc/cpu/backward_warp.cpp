@@ -67,7 +67,10 @@ inline Tap<scalar_t> make_tap(scalar_t px, scalar_t py, int64_t H, int64_t W, bo
     grad = (gx ? kGradX : 0) | (gy ? kGradY : 0);
   }
   // Points beyond one pixel outside the image touch no tap; checking first also keeps the
-  // float->int conversion below defined for huge or infinite coordinates.
+  // float->int conversion below defined for huge or infinite coordinates. A point at exactly -1
+  // counts as outside. (grid_sample reaches it through a normalised grid, and float rounding
+  // there decides whether it reads the weight-0 inside tap; that only shows when this tap is
+  // NaN or Inf.)
   if (!(px > -1 && px < scalar_t(W) && py > -1 && py < scalar_t(H))) return t;
   const scalar_t fx = std::floor(px), fy = std::floor(py);
   const int64_t x0 = static_cast<int64_t>(fx), y0 = static_cast<int64_t>(fy);  // >= -1, < W/H
