@@ -43,19 +43,19 @@ MAX_DISPLACEMENT = 4
 # every call finds the caches as the other callable left them ("cold"); with N > 0 each round
 # makes one untimed call and N timed calls of a callable before the next one ("warm", like a
 # pytest-benchmark loop, while load changes still hit all callables alike).
-BLOCK = 5
+DEFAULT_BLOCK = 5
 
 
-def interleaved_medians(functions: dict, rounds: int) -> dict:
+def interleaved_medians(functions: dict, rounds: int, block: int) -> dict:
     """Median wall time (s) of each no-argument callable, alternating them round by round."""
     for function in functions.values():
         function()
     times = {name: [] for name in functions}
     for _ in range(rounds):
         for name, function in functions.items():
-            if BLOCK:
+            if block:
                 function()
-            for _ in range(max(BLOCK, 1)):
+            for _ in range(max(block, 1)):
                 start = time.perf_counter()
                 function()
                 times[name].append(time.perf_counter() - start)
@@ -88,7 +88,7 @@ def random(shape, seed, positive=False, grad=False):
     return tensor.requires_grad_(grad)
 
 
-def measure_case(level: str, batch: int, rounds: int) -> dict:
+def measure_case(level: str, batch: int, rounds: int, block: int) -> dict:
     channels, height, width = LEVELS[level]
     shape = (batch, channels, height, width)
     cpp_corr = _dispatch.CPP.implementation("correlation")
@@ -112,6 +112,7 @@ def measure_case(level: str, batch: int, rounds: int) -> dict:
             ),
         },
         rounds,
+        block,
     )
     row.update({f"corr_{k}": v for k, v in corr.items()})
 
@@ -120,7 +121,9 @@ def measure_case(level: str, batch: int, rounds: int) -> dict:
     for _ in range(rounds):  # alternate thread counts round by round
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            scaling.setdefault(threads, []).append(interleaved_medians({"b": backward}, 1)["b"])
+            scaling.setdefault(threads, []).append(
+                interleaved_medians({"b": backward}, 1, block)["b"]
+            )
     row["corr_bwd_1t"] = statistics.median(scaling[1])
     row["corr_bwd_2t"] = statistics.median(scaling[2])
 
@@ -131,6 +134,7 @@ def measure_case(level: str, batch: int, rounds: int) -> dict:
             "ref": forward_backward(lambda: reference.backward_warp(f2, flow), f2, flow),
         },
         rounds,
+        block,
     )
     row.update({f"warp_{k}": v for k, v in warp.items()})
 
@@ -149,6 +153,7 @@ def measure_case(level: str, batch: int, rounds: int) -> dict:
             "mat_fwd_bwd": forward_backward(materialised, f1, m1, f2, m2),
         },
         rounds,
+        block,
     )
     row.update({f"dual_{k}": v for k, v in dual.items()})
     return row
@@ -184,36 +189,36 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    global BLOCK
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--json", help="also write the raw medians (seconds) here")
     parser.add_argument(
         "--block",
         type=int,
-        default=BLOCK,
+        default=DEFAULT_BLOCK,
         help="timed calls per callable per round after one untimed call (0: one call each, "
         "cold caches)",
     )
     parser.add_argument("--cases", default=",".join(f"{level}B{batch}" for level, batch in CASES))
     args = parser.parse_args(argv)
-    BLOCK = args.block
     if _dispatch.CPP.implementation("correlation") is None:
         raise SystemExit("flowdepth_ops._C is not built")
     wanted = set(args.cases.split(","))
-    rows = [measure_case(lv, b, args.rounds) for lv, b in CASES if f"{lv}B{b}" in wanted]
+    rows = [
+        measure_case(lv, b, args.rounds, args.block) for lv, b in CASES if f"{lv}B{b}" in wanted
+    ]
     load = os.getloadavg()
     print(markdown(rows))
     print(
         f"\n{cpu_model()}, {os.cpu_count()} CPUs, torch "
         f"{torch.__version__}, {args.rounds} interleaved rounds of "
-        f"{f'{BLOCK} warm calls' if BLOCK else 'one cold call'} each, load average "
+        f"{f'{args.block} warm calls' if args.block else 'one cold call'} each, load average "
         f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}"
     )
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(
-                {"rows": rows, "loadavg": load, "rounds": args.rounds, "block": BLOCK},
+                {"rows": rows, "loadavg": load, "rounds": args.rounds, "block": args.block},
                 handle,
                 indent=1,
             )

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, use_backend
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -26,3 +27,14 @@ def backend(request):
         pytest.skip("flowdepth_ops._C is not built")
     with use_backend(request.param):
         yield request.param
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a whole module (``pytestmark = pytest.mark.usefixtures("one_thread")``):
+    two OpenMP threads on a busy 2-core machine spin against each other (model forward+backward
+    measured 10x slower than on one thread)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

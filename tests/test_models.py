@@ -16,14 +16,7 @@ WITH_EMA = {"IV", "VI"}
 WITH_DUAL_HEAD = {"V", "VI"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Run this file on one thread: two OpenMP threads on a busy 2-core machine spin against
-    each other (forward+backward measured 10x slower than on one thread)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def build(variant: str, seed: int = 0) -> FlowDepthNet:

@@ -13,12 +13,7 @@ from flowdepth.models.stacked import deconv_as_conv, stacked_dense_forward
 TOLERANCE = {"atol": 1e-4, "rtol": 1e-4}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def frames(count: int, height: int = 64, width: int = 128, seed: int = 1) -> list[torch.Tensor]:

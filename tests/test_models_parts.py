@@ -27,13 +27,7 @@ RESNET18_WITHOUT_FC = 11_176_512  # torchvision resnet18: 11,689,512 minus fc (5
 MONODEPTH2_DEPTH_DECODER = 3_152_724
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One thread: two OpenMP threads on a busy 2-core machine spin against each other."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def torchvision_style_state(encoder: ResnetEncoder) -> dict[str, torch.Tensor]:

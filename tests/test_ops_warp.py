@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-from ops_samples import assert_matches_reference, make
+from ops_samples import CPP_BUILT, assert_matches_reference, make, use_backend
 
 import flowdepth_ops
 from flowdepth.data import flow_io, png
@@ -184,3 +184,21 @@ def test_gradients_over_several_channel_blocks(backend, padding_mode):
         torch.set_num_threads(threads)
     for single, double in zip(*results, strict=True):
         torch.testing.assert_close(single, double, rtol=0, atol=0, equal_nan=True)
+
+
+def test_cpp_point_exactly_one_pixel_outside_reads_no_tap():
+    """The C++ kernel's documented choice at the -1 tie: a sample point at x = -1 (or y = -1)
+    touches no pixel, so a NaN in the nearest column / row does not reach it (zeros padding).
+    The grid_sample reference decides this tie by the rounding of its normalised grid."""
+    if not CPP_BUILT:
+        pytest.skip("flowdepth_ops._C is not built")
+    x = torch.ones(1, 1, 4, 5)
+    x[0, 0, :, 0] = float("nan")  # first column
+    x[0, 0, 0, 1:] = float("nan")  # first row (off the first column)
+    flow = torch.zeros(1, 2, 4, 5)
+    flow[0, 0, 2, 1] = -2.0  # (y, x) = (2, 1) samples x = -1
+    flow[0, 1, 1, 3] = -2.0  # (1, 3) samples y = -1
+    with use_backend("cpp"):
+        out = flowdepth_ops.backward_warp(x, flow, "zeros")
+    assert out[0, 0, 2, 1].item() == 0.0 and out[0, 0, 1, 3].item() == 0.0
+    assert out[0, 0, 2, 2].item() == 1.0  # an ordinary inside point next to them
