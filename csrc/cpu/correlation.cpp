@@ -104,6 +104,13 @@ CorrelationGeometry check_correlation_args(const at::Tensor& f1, const at::Tenso
 }
 
 
+// Checks that `t` has the cost-volume shape (B, D*D, H, W) of `g`.
+void check_cost_volume_shape(const at::Tensor& t, const char* name, const CorrelationGeometry& g) {
+  TORCH_CHECK_VALUE(t.sizes() == at::IntArrayRef({g.batch, g.size() * g.size(), g.height, g.width}),
+                    name, " must have shape (B, D*D, H, W) = (", g.batch, ", ", g.size() * g.size(),
+                    ", ", g.height, ", ", g.width, "), got ", t.sizes());
+}
+
 at::Tensor correlation_forward_cpu(const at::Tensor& f1, const at::Tensor& f2,
                                    int64_t max_displacement, int64_t dilation_patch) {
   const auto g = check_correlation_args(f1, f2, max_displacement, dilation_patch);
@@ -147,11 +154,7 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cpu(const at::Tensor& gr
   const auto g = check_correlation_args(f1, f2, max_displacement, dilation_patch);
   check_nchw(grad_output, "grad_output", true);
   check_same_dtype(f1, "f1", grad_output, "grad_output");
-  TORCH_CHECK_VALUE(grad_output.sizes() == at::IntArrayRef({g.batch, g.size() * g.size(),
-                                                            g.height, g.width}),
-                    "grad_output must have shape (B, D*D, H, W) = (", g.batch, ", ",
-                    g.size() * g.size(), ", ", g.height, ", ", g.width, "), got ",
-                    grad_output.sizes());
+  check_cost_volume_shape(grad_output, "grad_output", g);
   if (f1.scalar_type() == at::kBFloat16) {
     // float32 accumulation: run the float32 kernels on converted copies (the inputs are half
     // the size of their float32 copies, so this stays within the memory of a float32 call).
@@ -201,24 +204,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
   const auto gm = check_correlation_args(m1, m2, max_displacement, dilation_patch, false);
   check_same_dtype(f1, "f1", m1, "m1");
   check_same_batch_and_space(f1, "f1", m1, "m1");
-  const std::vector<int64_t> shape{gf.batch, gf.size() * gf.size(), gf.height, gf.width};
   check_nchw(grad_output, "grad_output");
   check_same_dtype(f1, "f1", grad_output, "grad_output");
-  TORCH_CHECK_VALUE(grad_output.sizes() == at::IntArrayRef(shape),
-                    "grad_output must have shape (B, D*D, H, W) = ", at::IntArrayRef(shape),
-                    ", got ", grad_output.sizes());
+  check_cost_volume_shape(grad_output, "grad_output", gf);
+  const std::vector<int64_t> shape{gf.batch, gf.size() * gf.size(), gf.height, gf.width};
+  const bool saved = feature_cost.numel() > 0;
+  TORCH_CHECK_VALUE(!saved || feature_cost.sizes() == at::IntArrayRef(shape),
+                    "feature_cost must be empty or have shape ", at::IntArrayRef(shape), ", got ",
+                    feature_cost.sizes());
   const auto a = f1.contiguous(), b = f2.contiguous();
   const auto ma = m1.contiguous(), mb = m2.contiguous();
-  at::Tensor features_cost = feature_cost.numel() > 0
-                                 ? feature_cost.contiguous()
-                                 : correlation_forward_cpu(a, b, max_displacement, dilation_patch);
-  TORCH_CHECK_VALUE(features_cost.sizes() == at::IntArrayRef(shape),
-                    "feature_cost must be empty or have shape ", at::IntArrayRef(shape), ", got ",
-                    features_cost.sizes());
+  const auto feature_volume = saved ? feature_cost.contiguous()
+                                    : correlation_forward_cpu(a, b, max_displacement, dilation_patch);
   const auto mask_cost = correlation_forward_cpu(ma, mb, max_displacement, dilation_patch);
   const auto go = grad_output.contiguous();
   auto [grad_f1, grad_f2] = correlation_gradients(go, mask_cost, a, b, gf);
-  auto [grad_m1, grad_m2] = correlation_gradients(go, features_cost, ma, mb, gm);
+  auto [grad_m1, grad_m2] = correlation_gradients(go, feature_volume, ma, mb, gm);
   return {grad_f1, grad_m1, grad_f2, grad_m2};
 }
 
