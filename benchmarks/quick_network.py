@@ -3,14 +3,17 @@
 ``python benchmarks/quick_network.py [--size 320x1024] [--threads 2] [--rounds 5]`` builds
 variants I (separate monodepth2 + PWC-Net) and VI (random Kaiming init, eval mode, denormals
 flushed), and times ``predict(fast=False)`` ("plain"), ``predict(fast=True)`` ("fast") and
-``predict_sequence`` over 4 frames ("sequence", time per pair) at batch 1, calling the six in
-turn each round. It prints medians, FPS and each one's speed relative to variant I.
+``predict_sequence`` over 4 frames ("sequence", time per pair) at batch 1, calling them in turn
+each round. It prints medians, FPS and each one's speed relative to variant I in float32.
+``--precision float32,bfloat16`` adds every case again under ``torch.autocast("cpu",
+torch.bfloat16)`` (bfloat16 convolutions; flows, cost volumes and warps stay float32).
 ``bench_model.py`` has the full grid (variant V, both sizes, time shares, peak RSS, training step).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
@@ -21,6 +24,10 @@ from bench_ops import cpu_model
 from flowdepth.models import FlowDepthNet, ModelConfig
 
 SEQUENCE_FRAMES = 4
+PRECISIONS = {
+    "float32": contextlib.nullcontext,
+    "bfloat16": lambda: torch.autocast("cpu", dtype=torch.bfloat16),
+}
 
 
 def main(argv=None) -> int:
@@ -28,8 +35,12 @@ def main(argv=None) -> int:
     parser.add_argument("--size", default="320x1024", help="HxW, multiples of 32")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--precision", default="float32", help="comma list: float32, bfloat16")
     args = parser.parse_args(argv)
     height, width = (int(v) for v in args.size.lower().split("x"))
+    precisions = [p.strip() for p in args.precision.split(",")]
+    if not precisions or set(precisions) - set(PRECISIONS):
+        parser.error(f"--precision takes a comma list of {sorted(PRECISIONS)}")
     torch.set_flush_denormal(True)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -38,26 +49,45 @@ def main(argv=None) -> int:
     calls = {}
     for variant in ("I", "VI"):
         net = FlowDepthNet(ModelConfig.variant(variant)).eval()
-        calls[f"{variant} plain"] = (lambda n=net: n.predict(*frames[:2], fast=False), 1)
-        calls[f"{variant} fast"] = (lambda n=net: n.predict(*frames[:2], fast=True), 1)
-        calls[f"{variant} sequence"] = (lambda n=net: n.predict_sequence(frames), pairs)
+        for precision in precisions:
+            suffix = "" if precision == "float32" else f" {precision}"
+            region = PRECISIONS[precision]
+            calls[f"{variant} plain{suffix}"] = (
+                lambda n=net: n.predict(*frames[:2], fast=False),
+                1,
+                region,
+            )
+            calls[f"{variant} fast{suffix}"] = (
+                lambda n=net: n.predict(*frames[:2], fast=True),
+                1,
+                region,
+            )
+            calls[f"{variant} sequence{suffix}"] = (
+                lambda n=net: n.predict_sequence(frames),
+                pairs,
+                region,
+            )
     times = {name: [] for name in calls}
     with torch.inference_mode():
-        for function, _ in calls.values():
-            function()
-        for _ in range(args.rounds):
-            for name, (function, per_call) in calls.items():
-                start = time.perf_counter()
+        for function, _, region in calls.values():
+            with region():
                 function()
-                times[name].append((time.perf_counter() - start) / per_call)
+        for _ in range(args.rounds):
+            for name, (function, per_call, region) in calls.items():
+                with region():
+                    start = time.perf_counter()
+                    function()
+                    times[name].append((time.perf_counter() - start) / per_call)
     median = {name: statistics.median(values) for name, values in times.items()}
-    print("| variant / mode | ms per pair | FPS | × I plain | × I fast |")
-    print("|---|---|---|---|---|")
+    baseline = {key: median.get(f"I {key}") for key in ("plain", "fast")}
+    columns = [key for key, seconds in baseline.items() if seconds is not None]
+    print(
+        "| variant / mode | ms per pair | FPS | " + " | ".join(f"× I {c}" for c in columns) + " |"
+    )
+    print("|---|---|---|" + "---|" * len(columns))
     for name, seconds in median.items():
-        print(
-            f"| {name} | {1e3 * seconds:.1f} | {1 / seconds:.2f} "
-            f"| {median['I plain'] / seconds:.2f} | {median['I fast'] / seconds:.2f} |"
-        )
+        ratios = " | ".join(f"{baseline[c] / seconds:.2f}" for c in columns)
+        print(f"| {name} | {1e3 * seconds:.1f} | {1 / seconds:.2f} | {ratios} |")
     load = os.getloadavg()
     print(
         f"\n{height}x{width}, batch 1, {args.threads} threads, {cpu_model()}, torch "

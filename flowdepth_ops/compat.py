@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import _checks
+from ._autocast import float32_under_autocast
 from .correlation import correlation
 
 Pair = int | tuple[int, int]
@@ -95,6 +96,7 @@ def _general_path(input1, input2, kernel, patch, stride, padding, dilation, dila
     return summed.reshape(batch, ph_size, pw_size, *summed.shape[-2:])
 
 
+@float32_under_autocast
 def spatial_correlation_sample(
     input1: torch.Tensor,
     input2: torch.Tensor,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _dispatch, _extension
+from ._autocast import float32_under_autocast
 
 
 def check_correlation_args(
@@ -18,6 +19,7 @@ def check_correlation_args(
     _checks.check_int(dilation_patch, "dilation_patch", minimum=1)
 
 
+@float32_under_autocast
 def correlation(
     f1: torch.Tensor, f2: torch.Tensor, max_displacement: int = 4, dilation_patch: int = 1
 ) -> torch.Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _dispatch, _extension
+from ._autocast import float32_under_autocast
 from .correlation import check_correlation_args
 
 
@@ -16,6 +17,7 @@ def check_dual_head_args(features: torch.Tensor, masks: torch.Tensor, names=("fe
     _checks.check_batch_and_space(masks, masks_name, features, features_name)
 
 
+@float32_under_autocast
 def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
     """Masked dual-head product Ψ = M ⊗ Φ (paper Eq. 2), head-major channels.
 
@@ -38,6 +40,7 @@ def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tens
     return impl(features, masks)
 
 
+@float32_under_autocast
 def dual_head_correlation(
     f1: torch.Tensor,
     m1: torch.Tensor,

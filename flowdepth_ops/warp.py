@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _dispatch, _extension
+from ._autocast import float32_under_autocast
 from .correlation import _correlation_cpp, check_correlation_args
 
 PADDING_MODES = ("zeros", "border")
@@ -27,6 +28,7 @@ def check_warp_args(x: torch.Tensor, flow: torch.Tensor, padding_mode: str) -> N
         raise ValueError(f"padding_mode must be one of {PADDING_MODES}, got {padding_mode!r}")
 
 
+@float32_under_autocast
 def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zeros") -> torch.Tensor:
     """Bilinear backward warp: ``out[b, c, y, x] = x[b, c](x + u, y + v)``.
 
@@ -56,6 +58,7 @@ def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zero
     return impl(x, flow, padding_mode)
 
 
+@float32_under_autocast
 def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:
     """Validity of each backward-warp sample (what PWC-Net multiplies warped features by).
 
@@ -71,6 +74,7 @@ def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:
     return impl(flow)
 
 
+@float32_under_autocast
 def warp_correlation(
     f1: torch.Tensor,
     f2: torch.Tensor,

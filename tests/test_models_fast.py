@@ -121,3 +121,25 @@ def test_predict_sequence_checks_its_frames():
         model.predict_sequence(frames(1))
     with pytest.raises(ValueError, match="differ in shape"):
         model.predict_sequence([torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 96)])
+
+
+def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:
+    return ((got.float() - expected).abs().mean() / expected.abs().mean()).item()
+
+
+@pytest.mark.parametrize("variant", ["I", "VI"])
+def test_predict_under_bfloat16_autocast_stays_close_to_float32(variant):
+    """bfloat16 convolutions (AMX on recent Xeons), float32 flows, cost volumes and warps."""
+    model = build(variant)
+    sequence = frames(3)
+    with torch.inference_mode():
+        expected = model.predict_sequence(sequence)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = model.predict_sequence(sequence)
+    for pair_got, pair_expected in zip(got, expected, strict=True):
+        for flow, flow_expected in zip(pair_got.flow, pair_expected.flow, strict=True):
+            assert flow.dtype == torch.float32 and flow.shape == flow_expected.shape
+            assert relative_error(flow, flow_expected) < 0.04
+        for disp, disp_expected in zip(pair_got.disp_t, pair_expected.disp_t, strict=True):
+            assert disp.shape == disp_expected.shape
+            assert relative_error(disp, disp_expected) < 0.04
