@@ -5,8 +5,10 @@ variants I (separate monodepth2 + PWC-Net) and VI (random Kaiming init, eval mod
 flushed), and times ``predict(fast=False)`` ("plain"), ``predict(fast=True)`` ("fast") and
 ``predict_sequence`` over 4 frames ("sequence", time per pair) at batch 1, calling them in turn
 each round. It prints medians, FPS and each one's speed relative to variant I in float32.
-``--precision float32,bfloat16`` adds every case again under ``torch.autocast("cpu",
-torch.bfloat16)`` (bfloat16 convolutions; flows, cost volumes and warps stay float32).
+Float32 runs under ``torch.inference_mode``; ``--precision float32,bfloat16`` adds every case
+again under ``torch.no_grad`` and ``torch.autocast("cpu", torch.bfloat16)`` (bfloat16
+convolutions; flows, cost volumes and warps stay float32; one autocast region per call, so each
+call casts the weights once).
 ``bench_model.py`` has the full grid (variant V, both sizes, time shares, peak RSS, training step).
 """
 
@@ -24,10 +26,17 @@ from bench_ops import cpu_model
 from flowdepth.models import FlowDepthNet, ModelConfig
 
 SEQUENCE_FRAMES = 4
-PRECISIONS = {
-    "float32": contextlib.nullcontext,
-    "bfloat16": lambda: torch.autocast("cpu", dtype=torch.bfloat16),
-}
+
+
+@contextlib.contextmanager
+def bfloat16_autocast():
+    # no_grad, not inference_mode: inside inference_mode autocast does not cache the bfloat16
+    # copies of the weights and casts every weight again on every call
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        yield
+
+
+PRECISIONS = {"float32": torch.inference_mode, "bfloat16": bfloat16_autocast}
 
 
 def main(argv=None) -> int:
@@ -68,16 +77,15 @@ def main(argv=None) -> int:
                 region,
             )
     times = {name: [] for name in calls}
-    with torch.inference_mode():
-        for function, _, region in calls.values():
+    for function, _, region in calls.values():
+        with region():
+            function()
+    for _ in range(args.rounds):
+        for name, (function, per_call, region) in calls.items():
             with region():
+                start = time.perf_counter()
                 function()
-        for _ in range(args.rounds):
-            for name, (function, per_call, region) in calls.items():
-                with region():
-                    start = time.perf_counter()
-                    function()
-                    times[name].append((time.perf_counter() - start) / per_call)
+                times[name].append((time.perf_counter() - start) / per_call)
     median = {name: statistics.median(values) for name, values in times.items()}
     baseline = {key: median.get(f"I {key}") for key in ("plain", "fast")}
     columns = [key for key, seconds in baseline.items() if seconds is not None]

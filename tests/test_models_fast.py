@@ -98,6 +98,23 @@ def test_fast_predict_equals_plain_predict(variant):
         assert torch.equal(value, before[key]), key
 
 
+def test_fast_predict_follows_weight_changes():
+    """The stacked weights are cached per parameter version: an in-place update (optimiser step,
+    EMA update, load_state_dict) must reach the next fast call."""
+    model = build("VI")
+    image_t, image_t1 = frames(2)
+    with torch.inference_mode():
+        model.predict(image_t, image_t1)
+    estimator = model.teacher.teacher.estimators[-1]
+    with torch.no_grad():
+        estimator.dense[2][0].weight.mul_(0.5)
+        model.teacher.teacher.context.layers[0][0].bias.add_(0.2)
+    with torch.inference_mode():
+        plain = model.predict(image_t, image_t1, fast=False)
+        fast = model.predict(image_t, image_t1)
+    assert_outputs_close(fast, plain)
+
+
 @pytest.mark.parametrize("variant", ["I", "V", "VI"])
 def test_predict_sequence_equals_pairwise_predict(variant):
     model = build(variant)

@@ -16,6 +16,8 @@ The ``ConvTranspose2d(k=4, s=2, p=1)`` feature upsampling is rewritten as a 3x3 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -68,6 +70,72 @@ def _block(weight: torch.Tensor, layers_before: int, source: int, x0_channels: i
     return weight[:, start : start + width]
 
 
+@dataclass(frozen=True)
+class StackedWeights:
+    """Per source block (x0, y_0 .. y_4): one conv weight for every consumer of the block, its
+    split sizes, and (x0 block only) the consumers' biases."""
+
+    weights: list[torch.Tensor]
+    biases: list[torch.Tensor | None]
+    sizes: list[list[int]]
+
+
+def stacked_weights(
+    estimator: DenseFlowEstimator, context: ContextNetwork | None, upsample: bool
+) -> StackedWeights:
+    """The regrouped weights :func:`stacked_dense_forward` convolves with (differentiable)."""
+    c0 = estimator.in_channels
+    layers = len(estimator.dense)
+    final_consumers = [(estimator.predict_flow.weight, estimator.predict_flow.bias)]
+    if context is not None:
+        first_context = context.layers[0][0]
+        final_consumers.append((first_context.weight, first_context.bias))
+    if upsample:
+        final_consumers.append(
+            (deconv_as_conv(estimator.upfeat), estimator.upfeat.bias.repeat_interleave(4))
+        )
+    dense = [(seq[0].weight, seq[0].bias) for seq in estimator.dense]
+    weights, biases, sizes = [], [], []
+    for source in range(-1, layers):
+        parts = [_block(dense[k][0], k, source, c0) for k in range(source + 1, layers)]
+        parts += [_block(w, layers, source, c0) for w, _ in final_consumers]
+        weights.append(torch.cat(parts))
+        sizes.append([p.shape[0] for p in parts])
+        # every consumer reads x0, so the x0 block's convolution adds all the biases
+        biases.append(torch.cat([b for _, b in dense + final_consumers]) if source < 0 else None)
+    return StackedWeights(weights, biases, sizes)
+
+
+def _cached_stacked_weights(
+    estimator: DenseFlowEstimator, context: ContextNetwork | None, upsample: bool, x0: torch.Tensor
+) -> StackedWeights:
+    """``stacked_weights`` built once per weight version and compute dtype (inference only).
+
+    Under autocast the cache holds the weights already cast to the autocast dtype: autocast
+    itself does not cache casts of these non-leaf tensors (nor of any weight under
+    ``inference_mode``) and would cast them on every call.
+    """
+    device = x0.device.type
+    dtype = x0.dtype
+    if device in ("cpu", "cuda") and torch.is_autocast_enabled(device):
+        dtype = torch.get_autocast_dtype(device)
+    modules = [estimator] if context is None else [estimator, context]
+    version = tuple((p.data_ptr(), p._version) for m in modules for p in m.parameters())
+    key = (id(context), upsample, dtype, x0.device)
+    cache = estimator.__dict__.setdefault("_stacked_cache", {})
+    entry = cache.get(key)
+    if entry is None or entry[0] != version:
+        with torch.inference_mode(False), torch.no_grad():
+            built = stacked_weights(estimator, context, upsample)
+            built = StackedWeights(
+                [w.to(dtype) for w in built.weights],
+                [None if b is None else b.to(dtype) for b in built.biases],
+                built.sizes,
+            )
+        cache[key] = entry = (version, built)
+    return entry[1]
+
+
 def stacked_dense_forward(
     estimator: DenseFlowEstimator,
     x0: torch.Tensor,
@@ -86,29 +154,22 @@ def stacked_dense_forward(
 
     Returns:
         flow (N, 2, h, w), and up_flow, up_feat (N, 2, *upsample_size) or ``None, None``.
-    """
-    c0 = x0.shape[1]
-    layers = len(estimator.dense)
-    final_consumers = [(estimator.predict_flow.weight, 2)]
-    if context is not None:
-        first_context = context.layers[0][0]
-        final_consumers.append((first_context.weight, first_context.out_channels))
-    if upsample_size is not None:
-        feature_deconv = deconv_as_conv(estimator.upfeat)
-        final_consumers.append((feature_deconv, feature_deconv.shape[0]))
-    dense_weights = [seq[0].weight for seq in estimator.dense]
 
-    finals: list[torch.Tensor | None] = [None] * len(final_consumers)
+    With gradients disabled the regrouped weights are cached on ``estimator`` (rebuilt when a
+    parameter changes); with gradients on they are rebuilt each call and stay differentiable.
+    """
+    upsample = upsample_size is not None
+    if torch.is_grad_enabled():
+        stacked = stacked_weights(estimator, context, upsample)
+    else:
+        stacked = _cached_stacked_weights(estimator, context, upsample, x0)
+    layers = len(estimator.dense)
+    finals: list[torch.Tensor | None] = [None] * (len(stacked.sizes[-1]))
     pending: list[torch.Tensor | None] = [None] * layers
     source = x0
-    for source_index in range(-1, layers):
-        parts = [
-            _block(dense_weights[k], k, source_index, c0) for k in range(source_index + 1, layers)
-        ]
-        parts += [_block(w, layers, source_index, c0) for w, _ in final_consumers]
-        stacked = F.conv2d(source, torch.cat(parts), padding=1)
-        sizes = [p.shape[0] for p in parts]
-        pieces = torch.split(stacked, sizes, dim=1)
+    for index, source_index in enumerate(range(-1, layers)):
+        out = F.conv2d(source, stacked.weights[index], stacked.biases[index], padding=1)
+        pieces = torch.split(out, stacked.sizes[index], dim=1)
         for offset, k in enumerate(range(source_index + 1, layers)):
             piece = pieces[offset]
             pending[k] = piece if pending[k] is None else pending[k].add_(piece)
@@ -116,20 +177,17 @@ def stacked_dense_forward(
             finals[i] = piece if finals[i] is None else finals[i].add_(piece)
         if source_index + 1 < layers:
             k = source_index + 1
-            bias = estimator.dense[k][0].bias.view(1, -1, 1, 1)
-            source = F.leaky_relu(pending[k].add_(bias), LEAKY_SLOPE)
+            source = F.leaky_relu(pending[k], LEAKY_SLOPE)
             pending[k] = None
 
-    flow = finals[0] + estimator.predict_flow.bias.view(1, -1, 1, 1)
+    # under autocast the convolutions return bfloat16; flows in pixels stay in x0's precision
+    flow = finals[0].to(torch.promote_types(finals[0].dtype, x0.dtype))
     if up_flow is not None:
         flow = flow + up_flow
-    index = 1
     if context is not None:
-        first_context = context.layers[0][0]
-        hidden = F.leaky_relu(finals[index] + first_context.bias.view(1, -1, 1, 1), LEAKY_SLOPE)
+        hidden = F.leaky_relu(finals[1], LEAKY_SLOPE)
         flow = flow + context.predict_flow(context.layers[1:](hidden))
-        index += 1
-    if upsample_size is None:
+    if not upsample:
         return flow, None, None
-    up_feat = F.pixel_shuffle(finals[index], 2) + estimator.upfeat.bias.view(1, -1, 1, 1)
+    up_feat = F.pixel_shuffle(finals[-1], 2)
     return flow, crop_to(estimator.upflow(flow), upsample_size), crop_to(up_feat, upsample_size)
