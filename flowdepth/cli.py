@@ -84,13 +84,19 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("inputs", nargs="+", help="two images, or one folder of consecutive frames")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--out", required=True)
+    p.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="bfloat16: autocast convolutions (about 2x faster on CPUs with AMX/AVX-512 BF16)",
+    )
     p.set_defaults(func=_run_predict)
 
 
 def _run_predict(args: argparse.Namespace) -> None:
     from .apps.predict import predict_paths
 
-    predict_paths(args.inputs, args.checkpoint, args.out)
+    predict_paths(args.inputs, args.checkpoint, args.out, args.precision)
 
 
 def _add_params(sub: argparse._SubParsersAction) -> None:

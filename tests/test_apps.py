@@ -108,6 +108,28 @@ def test_predict_pair_and_folder(demo_run, tmp_path):
     assert len(frame_pairs([str(drive)])) == TINY.frames_per_sequence - 1
 
 
+def test_predict_folder_equals_pairwise_and_bfloat16_stays_close(demo_run, tmp_path):
+    """A folder runs as one sequence (each frame encoded once); its outputs equal those of the
+    pairs run one by one, and ``precision="bfloat16"`` stays near float32."""
+    out, result = demo_run
+    drive = next((out / "data" / "raw").glob("*/*_sync/image_02/data"))
+    pairs = frame_pairs([str(drive)])
+    written = predict_paths([str(drive)], result["checkpoint"], tmp_path / "folder")
+    low = predict_paths([str(drive)], result["checkpoint"], tmp_path / "bf16", "bfloat16")
+    assert [w.name for w in written] == [first.stem for first, _ in pairs]
+    for (first, second), stem, low_stem in zip(pairs, written, low, strict=True):
+        single = predict_paths([str(first), str(second)], result["checkpoint"], tmp_path / "one")
+        flow, flow_single = read_flo(f"{stem}_flow.flo"), read_flo(f"{single[0]}_flow.flo")
+        np.testing.assert_allclose(flow, flow_single, rtol=1e-4, atol=1e-4)
+        disp = np.load(f"{stem}_disp.npy")
+        np.testing.assert_allclose(disp, np.load(f"{single[0]}_disp.npy"), rtol=1e-4, atol=1e-6)
+        flow_low, disp_low = read_flo(f"{low_stem}_flow.flo"), np.load(f"{low_stem}_disp.npy")
+        assert np.abs(flow_low - flow).mean() <= 0.05 * np.abs(flow).mean() + 1e-3
+        assert np.abs(disp_low - disp).mean() <= 0.05 * np.abs(disp).mean()
+    with pytest.raises(ValueError, match="precision must be one of"):
+        predict_paths([str(drive)], result["checkpoint"], tmp_path / "x", "float16")
+
+
 def test_find_dataset_roots_rejects_unknown_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="neither a KITTI-raw tree"):
         find_dataset_roots(tmp_path)

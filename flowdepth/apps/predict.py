@@ -3,10 +3,13 @@
 For each pair (t, t+1) it writes, named after frame t: ``<name>_disp.png`` (colour-mapped
 disparity), ``<name>_disp.npy`` ((H, W) float32 network disparity), ``<name>_flow.png``
 (Middlebury colour wheel) and ``<name>_flow.flo``, all at the input image's resolution.
+``--precision bfloat16`` runs the convolutions in bfloat16 under ``torch.autocast``.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -39,38 +42,70 @@ def frame_pairs(inputs: list[str]) -> list[tuple[Path, Path]]:
     raise ValueError(f"give two images or one folder of frames, got {len(paths)} paths")
 
 
-@torch.inference_mode()
-def predict_pair(model, image_t: torch.Tensor, image_t1: torch.Tensor, height: int, width: int):
-    """(3, H0, W0) frames in [0, 1] -> disparity (H0, W0) and flow (2, H0, W0) at input size."""
-    size = image_t.shape[-2:]
-    out = model.predict(
-        _network_input(image_t[None], height, width), _network_input(image_t1[None], height, width)
-    )
-    disp = F.interpolate(out.disp_t[0], size=size, mode="bilinear", align_corners=False)[0, 0]
-    flow = resize_flow(out.flow[0][0].float(), *size)
-    return disp.float(), flow
+PRECISIONS = ("float32", "bfloat16")
 
 
-def predict_paths(inputs: list[str], checkpoint: str | Path, out_dir: str | Path) -> list[Path]:
-    """Run a checkpoint on ``inputs`` and write the outputs into ``out_dir``."""
+@contextlib.contextmanager
+def inference_precision(precision: str, device: torch.device) -> Iterator[None]:
+    """No gradients; with ``"bfloat16"`` also ``torch.autocast`` (bfloat16 convolutions, float32
+    flows, cost volumes and warps; fast on CPUs with AMX or AVX-512 BF16)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "float32":
+        with torch.inference_mode():
+            yield
+        return
+    # no_grad rather than inference_mode: autocast caches the weights' bfloat16 copies only
+    # outside inference_mode
+    with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
+        yield
+
+
+def _at_input_size(out, size) -> tuple[torch.Tensor, torch.Tensor]:
+    disp = F.interpolate(out.disp_t[0].float(), size=size, mode="bilinear", align_corners=False)
+    return disp[0, 0], resize_flow(out.flow[0][0].float(), *size)
+
+
+def predict_paths(
+    inputs: list[str], checkpoint: str | Path, out_dir: str | Path, precision: str = "float32"
+) -> list[Path]:
+    """Run a checkpoint on ``inputs`` and write the outputs into ``out_dir``.
+
+    Frames are read one at a time and each is encoded once (:meth:`iter_predict_sequence`), so
+    a folder of any length runs in constant memory. ``precision``: see :func:`inference_precision`.
+    """
     pairs = frame_pairs(inputs)
     model, config = load_trained_model(checkpoint)
     height, width = config["data"]["height"], config["data"]["width"]
+    device = next(model.parameters()).device
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    paths = [pairs[0][0]] + [second for _, second in pairs]
+    size = None
+
+    def network_inputs() -> Iterator[torch.Tensor]:
+        nonlocal size
+        for path in paths:
+            image = image_to_tensor(read_image(path))
+            if size is not None and image.shape[-2:] != size:
+                raise ValueError(f"{path} differs in size from {paths[0]}")
+            size = image.shape[-2:]
+            yield _network_input(image[None].to(device), height, width)
+
     written = []
-    for first, second in pairs:
-        image_t = image_to_tensor(read_image(first))
-        image_t1 = image_to_tensor(read_image(second))
-        if image_t.shape != image_t1.shape:
-            raise ValueError(f"{first} and {second} differ in size")
-        disp, flow = predict_pair(model, image_t, image_t1, height, width)
-        stem = out / first.stem
-        np.save(f"{stem}_disp.npy", disp.numpy())
-        save_png(f"{stem}_disp.png", colorize(disp.numpy()))
-        flow_hw2 = flow.permute(1, 2, 0).numpy()
-        write_flo(f"{stem}_flow.flo", flow_hw2)
-        save_png(f"{stem}_flow.png", flow_to_color(flow_hw2))
-        written.append(stem)
-        print(f"{first.name} -> {stem}_{{disp,flow}}.*")
+    with inference_precision(precision, device):
+        outputs = model.iter_predict_sequence(network_inputs())
+        for (first, _), output in zip(pairs, outputs, strict=True):
+            disp, flow = _at_input_size(output, size)
+            written.append(_write_outputs(out / first.stem, disp.cpu(), flow.cpu()))
+            print(f"{first.name} -> {out / first.stem}_{{disp,flow}}.*")
     return written
+
+
+def _write_outputs(stem: Path, disp: torch.Tensor, flow: torch.Tensor) -> Path:
+    np.save(f"{stem}_disp.npy", disp.numpy())
+    save_png(f"{stem}_disp.png", colorize(disp.numpy()))
+    flow_hw2 = flow.permute(1, 2, 0).numpy()
+    write_flo(f"{stem}_flow.flo", flow_hw2)
+    save_png(f"{stem}_flow.png", flow_to_color(flow_hw2))
+    return stem

@@ -23,7 +23,7 @@ read frame t+1's unrefined and frame t's refined depth features).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -118,20 +118,28 @@ class FlowDepthNet(nn.Module):
         frames = list(frames)
         if len(frames) < 2:
             raise ValueError(f"predict_sequence needs at least 2 frames, got {len(frames)}")
-        for image_t, image_t1 in zip(frames[:-1], frames[1:], strict=True):
-            check_image_pair(image_t, image_t1)
-        if self.config.shared_encoder:
-            encode = self.encoder
-        else:
-            encode = self.baseline.pwc.pyramid
-        outputs = []
-        previous = encode(frames[0])
-        for image_t, image_t1 in zip(frames[:-1], frames[1:], strict=True):
+        return list(self.iter_predict_sequence(frames, fast))
+
+    def iter_predict_sequence(
+        self, frames: Iterable[torch.Tensor], fast: bool = True
+    ) -> Iterator[FlowDepthOutput]:
+        """:meth:`predict_sequence` as a generator: reads one frame ahead and holds only the
+        previous frame's features, so a video of any length runs in constant memory.
+
+        Yields one output per consecutive pair; fewer than 2 frames yield nothing.
+        """
+        encode = self.encoder if self.config.shared_encoder else self.baseline.pwc.pyramid
+        previous_image, previous = None, None
+        for image_t1 in frames:
+            if previous_image is None:
+                check_image_pair(image_t1, image_t1)
+                previous_image, previous = image_t1, encode(image_t1)
+                continue
+            check_image_pair(previous_image, image_t1)
             current = encode(image_t1)
             pair = [torch.cat([a, b]) for a, b in zip(previous, current, strict=True)]
-            outputs.append(self._predict(image_t, image_t1, fast, pair))
-            previous = current
-        return outputs
+            yield self._predict(previous_image, image_t1, fast, pair)
+            previous_image, previous = image_t1, current
 
     def _predict(self, image_t, image_t1, fast: bool, features) -> FlowDepthOutput:
         if not self.config.shared_encoder:
