@@ -6,7 +6,10 @@ size (192x640, 320x1024) x mode x threads (1, 2):
 - ``plain``: contiguous layout, ``predict(fast=False)`` (module by module, as trained);
 - ``fast``: channels_last, ``predict`` (stacked estimators, see ``flowdepth.models.stacked``);
 - ``sequence``: like ``fast`` through ``predict_sequence`` over 3 frames (each frame encoded
-  once), time per pair.
+  once), time per pair;
+- ``sequence-bf16``: ``sequence`` under ``torch.no_grad`` and ``torch.autocast("cpu",
+  torch.bfloat16)`` (bfloat16 convolutions, float32 flows / cost volumes / warps). The other
+  modes run under ``torch.inference_mode``.
 
 Every case records FPS (median and best round, wall clock), the CPU time per pair, and the share
 of the forward spent in flowdepth_ops and in convolutions, timed by wrapping the functions (the
@@ -37,7 +40,7 @@ from flowdepth.models import FlowDepthNet, ModelConfig
 SIZES = {"192x640": (192, 640), "320x1024": (320, 1024)}
 SMOKE_SIZE = (64, 128)
 VARIANTS = ("I", "V", "VI")
-MODES = ("plain", "fast", "sequence")
+MODES = ("plain", "fast", "sequence", "sequence-bf16")
 THREAD_COUNTS = (1, 2)
 SEQUENCE_FRAMES = 3
 # Table I, GPU, 1024x320 (variant I has no FPS in the paper)
@@ -104,22 +107,39 @@ def build(variant: str, mode: str) -> FlowDepthNet:
     return model
 
 
+@contextlib.contextmanager
+def inference_region(mode: str):
+    if mode != "sequence-bf16":
+        with torch.inference_mode():
+            yield
+        return
+    # no_grad, not inference_mode: autocast caches the weights' bfloat16 copies only outside it
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        yield
+
+
 def make_runner(model: FlowDepthNet, mode: str, height: int, width: int):
-    """A callable running one measured unit, and the number of pairs it predicts."""
+    """A callable running one measured unit (inside its no-grad / autocast region), and the
+    number of pairs it predicts."""
     generator = torch.Generator().manual_seed(0)
     layout = torch.contiguous_format if mode == "plain" else torch.channels_last
     frames = [
         torch.rand(1, 3, height, width, generator=generator).contiguous(memory_format=layout)
         for _ in range(SEQUENCE_FRAMES)
     ]
-    if mode == "sequence":
-        return (lambda: model.predict_sequence(frames)[-1]), SEQUENCE_FRAMES - 1
-    return (lambda: model.predict(frames[0], frames[1], fast=mode == "fast")), 1
+
+    def run():
+        with inference_region(mode):
+            if mode.startswith("sequence"):
+                return model.predict_sequence(frames)[-1]
+            return model.predict(frames[0], frames[1], fast=mode == "fast")
+
+    return run, SEQUENCE_FRAMES - 1 if mode.startswith("sequence") else 1
 
 
 def time_shares(run) -> dict[str, float]:
     totals: dict[str, float] = {}
-    with torch.inference_mode(), timed_calls(totals):
+    with timed_calls(totals):
         start = time.perf_counter()
         run()
         total = time.perf_counter() - start
@@ -146,15 +166,13 @@ def test_inference_fps(benchmark, request, variant, size, mode, threads):
 
     def measured():
         start_wall, start_cpu = time.perf_counter(), time.process_time()
-        with torch.inference_mode():
-            out = run()
+        out = run()
         wall.append((time.perf_counter() - start_wall) / pairs)
         cpu.append((time.process_time() - start_cpu) / pairs)
         return out
 
     with cpu_settings(threads):
-        with torch.inference_mode():
-            run()  # warm-up: oneDNN primitive creation for every conv shape
+        run()  # warm-up: oneDNN primitive creation for every conv shape
         wall.clear(), cpu.clear()
         out = benchmark.pedantic(measured, rounds=3, iterations=1, warmup_rounds=0)
         shares = time_shares(run)
