@@ -202,18 +202,28 @@ def test_inference_fps(benchmark, request, variant, size, mode, threads):
 
 
 PEAK_RSS_SCRIPT = """
-import resource, sys, torch
+import sys, torch
 from flowdepth.models import FlowDepthNet, ModelConfig
+
+
+def status_mib(field):
+    # VmHWM is this process's own high-water mark; getrusage's ru_maxrss is not: Linux carries
+    # it over from the parent through fork and exec, so it starts at pytest's peak
+    with open("/proc/self/status") as status:
+        line = next(line for line in status if line.startswith(field + ":"))
+    return int(line.split()[1]) / 1024
+
+
 variant, mode, height, width = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 torch.set_num_threads(1)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 model = FlowDepthNet(ModelConfig.variant(variant)).eval()
 if mode == "fast":
     model = model.to(memory_format=torch.channels_last)
 images = [torch.rand(1, 3, height, width) for _ in range(2)]
+before = status_mib("VmRSS")
 with torch.inference_mode():
     model.predict(*images, fast=mode == "fast")
-print(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+print(before, status_mib("VmHWM"))
 """
 
 
@@ -221,7 +231,8 @@ print(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 @pytest.mark.parametrize("size", list(SIZES))
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_peak_rss(benchmark, request, variant, size, mode):
-    """Peak resident memory of one ``predict`` in a fresh process (KiB as Linux reports it)."""
+    """Peak resident memory of one ``predict`` in a fresh process (Linux ``VmHWM``), and the
+    resident set just before it (model and images built)."""
     if smoke(request) and (size != "192x640" or variant != "VI"):
         pytest.skip("smoke run: one case")
     height, width = image_size(request, size)
@@ -229,7 +240,7 @@ def test_peak_rss(benchmark, request, variant, size, mode):
 
     def measure():
         done = subprocess.run(command, capture_output=True, text=True, check=True, timeout=600)
-        return [int(v) for v in done.stdout.split()]
+        return [float(v) for v in done.stdout.split()]
 
     before, peak = benchmark.pedantic(measure, rounds=1, iterations=1)
     assert peak >= before > 0
@@ -238,11 +249,11 @@ def test_peak_rss(benchmark, request, variant, size, mode):
             "variant": variant,
             "size": f"{height}x{width}",
             "mode": mode,
-            "peak_rss_mib": round(peak / 1024, 1),
-            "rss_after_import_mib": round(before / 1024, 1),
+            "peak_rss_mib": round(peak, 1),
+            "rss_before_predict_mib": round(before, 1),
         }
     )
-    print(f"\nvariant {variant} {height}x{width} {mode}: peak RSS {peak / 1024:.0f} MiB")
+    print(f"\nvariant {variant} {height}x{width} {mode}: peak RSS {peak:.0f} MiB")
 
 
 @pytest.mark.parametrize("threads", THREAD_COUNTS)
@@ -308,3 +319,30 @@ def test_quick_network_script_runs(capsys):
         torch.set_flush_denormal(False)
     printed = capsys.readouterr().out
     assert "| VI sequence |" in printed and "| I plain |" in printed
+
+
+def test_report_model_renders_every_table(tmp_path):
+    """``report_model.py`` turns this file's JSON rows into the README tables."""
+    import json
+
+    import report_model
+
+    def inference(variant, mode, fps):
+        info = {"variant": variant, "size": "192x640", "threads": 2, "mode": mode, "fps": fps}
+        info.update(best_fps=fps * 1.1, cpu_ms_per_pair=900.0, conv_share=0.8)
+        return {"extra_info": dict(info, flowdepth_ops_share=0.02)}
+
+    rows = [inference("I", "plain", 2.0), inference("VI", "plain", 1.5)]
+    rows.append(inference("VI", "sequence", 3.0))
+    rows.append({"extra_info": {"variant": "VI", "size": "192x640", "mode": "fast",
+                                "peak_rss_mib": 900.0, "rss_before_predict_mib": 300.0}})  # fmt: skip
+    rows.append({"extra_info": {"variant": "VI", "size": "192x640", "threads": 1, "step_s": 2.5}})
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps({"benchmarks": rows, "machine_info": {"cpu_model": "test CPU"}}))
+    output = tmp_path / "tables.md"
+    assert report_model.main([str(path), "-o", str(output)]) == 0
+    text = output.read_text()
+    assert "| 192x640 | 2 | plain | 2.00 (2.20) |  | 1.50 (1.65) | 0.75 | 0.75 |" in text
+    assert "| 192x640 | 2 | sequence |  |  | 3.00 (3.30) |  | 1.50 |" in text
+    assert "| VI | 192x640 | fast | 900 | 300 |" in text and "| VI | 192x640 | 1 | 2.50 |" in text
+    assert "test CPU" in text

@@ -109,12 +109,14 @@ def markdown(data: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None, render=None, description: str | None = None) -> int:
+    """Command line: ``json_file [-o output]``; ``render`` (default :func:`markdown`) turns the
+    JSON document into the text written."""
+    parser = argparse.ArgumentParser(description=description or __doc__.splitlines()[0])
     parser.add_argument("json_file", type=Path, help="output of pytest --benchmark-json")
     parser.add_argument("-o", "--output", type=Path, help="write here instead of stdout")
     args = parser.parse_args(argv)
-    text = markdown(json.loads(args.json_file.read_text()))
+    text = (render or markdown)(json.loads(args.json_file.read_text()))
     if args.output is None:
         sys.stdout.write(text)
     else:
