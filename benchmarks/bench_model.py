@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -290,7 +289,6 @@ def test_training_step(benchmark, request, variant, threads):
         loss = benchmark.pedantic(step, rounds=2, iterations=1)
         seconds = (time.perf_counter() - start) / 2
     assert loss == loss  # finite, not NaN
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     benchmark.extra_info.update(
         {
             "variant": variant,
@@ -298,7 +296,6 @@ def test_training_step(benchmark, request, variant, threads):
             "threads": threads,
             "step_s": round(seconds, 3),
             "load_average_1min": round(os.getloadavg()[0], 2),
-            "process_peak_rss_mib": round(peak / 1024, 1),
         }
     )
     print(

@@ -57,8 +57,11 @@ def inference_table(rows: list[dict]) -> list[str]:
 
 
 def shares_table(rows: list[dict]) -> list[str]:
+    """One thread only: its CPU time is the number a shared machine disturbs least."""
+    fewest = min(r["threads"] for r in rows)
     ordered = sorted(
-        rows, key=lambda r: (_size_key(r["size"]), r["threads"], r["variant"], _mode_key(r["mode"]))
+        (r for r in rows if r["threads"] == fewest),
+        key=lambda r: (_size_key(r["size"]), r["variant"], _mode_key(r["mode"])),
     )
     header = [
         "variant",
@@ -112,7 +115,7 @@ def markdown(data: dict) -> str:
     ]
     sections = [
         ("Inference, batch 1 (FPS: median of 3 rounds, best in brackets)", "fps", inference_table),
-        ("Where the time goes", "conv_share", shares_table),
+        ("Where the time goes (1 thread)", "conv_share", shares_table),
         ("Peak resident memory of one predict (fresh process, 1 thread)", "peak_rss_mib", rss_table),
         ("Training step (forward with backward flow, loss, backward, Adam, EMA)", "step_s",
          training_table),
