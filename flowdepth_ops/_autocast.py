@@ -25,6 +25,12 @@ def _up(value):
     return value
 
 
+def _autocast_on(device_type: str) -> bool:
+    # devices autocast does not know (meta, ...) make is_autocast_enabled raise; the op's own
+    # checks then report the device
+    return torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type)
+
+
 def float32_under_autocast(op: Op) -> Op:
     """Wrap a public op so that, under ``torch.autocast`` for the device of its first tensor
     argument, low-precision float tensor arguments become float32 and autocast is off inside."""
@@ -32,7 +38,7 @@ def float32_under_autocast(op: Op) -> Op:
     @functools.wraps(op)
     def wrapper(*args, **kwargs):
         first = next((a for a in (*args, *kwargs.values()) if isinstance(a, torch.Tensor)), None)
-        if first is None or not torch.is_autocast_enabled(first.device.type):
+        if first is None or not _autocast_on(first.device.type):
             return op(*args, **kwargs)
         args = tuple(_up(a) for a in args)
         kwargs = {name: _up(value) for name, value in kwargs.items()}

@@ -27,10 +27,11 @@ class Conv3x3(nn.Module):
         self.conv = nn.Conv2d(in_channels, out_channels, 3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.device.type in ("cpu", "cuda") and torch.is_autocast_enabled(x.device.type):
+        device = x.device.type
+        if torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device):
             # Padding only moves values. Autocast would run it in float32 (reflection padding
             # is on its float32 list): two casts of a tensor at up to full resolution.
-            with torch.autocast(x.device.type, enabled=False):
+            with torch.autocast(device, enabled=False):
                 x = self.pad(x)
         else:
             x = self.pad(x)

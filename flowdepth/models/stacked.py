@@ -117,7 +117,7 @@ def _cached_stacked_weights(
     """
     device = x0.device.type
     dtype = x0.dtype
-    if device in ("cpu", "cuda") and torch.is_autocast_enabled(device):
+    if torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device):
         dtype = torch.get_autocast_dtype(device)
     modules = [estimator] if context is None else [estimator, context]
     version = tuple((p.data_ptr(), p._version) for m in modules for p in m.parameters())
