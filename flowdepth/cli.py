@@ -67,9 +67,18 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_evaluate)
 
 
+def _flush_denormals() -> None:
+    """Denormal activations can make CPU convolutions 10-20x slower; inference does not need
+    them, and the command owns its process."""
+    import torch
+
+    torch.set_flush_denormal(True)
+
+
 def _run_evaluate(args: argparse.Namespace) -> None:
     from .apps.evaluation import evaluate_checkpoint
 
+    _flush_denormals()
     evaluate_checkpoint(
         args.checkpoint,
         args.data,
@@ -96,6 +105,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 def _run_predict(args: argparse.Namespace) -> None:
     from .apps.predict import predict_paths
 
+    _flush_denormals()
     predict_paths(args.inputs, args.checkpoint, args.out, args.precision)
 
 
