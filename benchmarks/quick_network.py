@@ -2,8 +2,9 @@
 
 ``python benchmarks/quick_network.py [--size 320x1024] [--threads 2] [--rounds 5]`` builds
 variants I (separate monodepth2 + PWC-Net) and VI (random Kaiming init, eval mode, denormals
-flushed), and times ``predict(fast=False)`` ("plain"), ``predict(fast=True)`` ("fast") and
-``predict_sequence`` over 4 frames ("sequence", time per pair) at batch 1, calling them in turn
+flushed), and times ``predict(fast=False)`` ("plain", contiguous layout: the networks as
+trained), ``predict(fast=True)`` ("fast") and ``predict_sequence`` over 4 frames ("sequence",
+time per pair), both in channels_last like ``bench_model.py``, at batch 1, calling them in turn
 each round. It prints medians, FPS and each one's speed relative to variant I in float32.
 Float32 runs under ``torch.inference_mode``; ``--precision float32,bfloat16`` adds every case
 again under ``torch.no_grad`` and ``torch.autocast("cpu", torch.bfloat16)`` (bfloat16
@@ -54,10 +55,14 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     frames = [torch.rand(1, 3, height, width) for _ in range(SEQUENCE_FRAMES)]
+    frames_cl = [f.contiguous(memory_format=torch.channels_last) for f in frames]
     pairs = SEQUENCE_FRAMES - 1
     calls = {}
     for variant in ("I", "VI"):
         net = FlowDepthNet(ModelConfig.variant(variant)).eval()
+        net_cl = FlowDepthNet(ModelConfig.variant(variant)).eval()
+        net_cl.load_state_dict(net.state_dict())
+        net_cl = net_cl.to(memory_format=torch.channels_last)
         for precision in precisions:
             suffix = "" if precision == "float32" else f" {precision}"
             region = PRECISIONS[precision]
@@ -67,12 +72,12 @@ def main(argv=None) -> int:
                 region,
             )
             calls[f"{variant} fast{suffix}"] = (
-                lambda n=net: n.predict(*frames[:2], fast=True),
+                lambda n=net_cl: n.predict(*frames_cl[:2], fast=True),
                 1,
                 region,
             )
             calls[f"{variant} sequence{suffix}"] = (
-                lambda n=net: n.predict_sequence(frames),
+                lambda n=net_cl: n.predict_sequence(frames_cl),
                 pairs,
                 region,
             )
