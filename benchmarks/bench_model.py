@@ -34,6 +34,7 @@ import torch.nn.functional as F
 
 import flowdepth.models.baseline as baseline_module
 import flowdepth.models.exchange as exchange_module
+from flowdepth.apps.predict import inference_precision
 from flowdepth.models import FlowDepthNet, ModelConfig
 
 SIZES = {"192x640": (192, 640), "320x1024": (320, 1024)}
@@ -106,15 +107,9 @@ def build(variant: str, mode: str) -> FlowDepthNet:
     return model
 
 
-@contextlib.contextmanager
 def inference_region(mode: str):
-    if mode != "sequence-bf16":
-        with torch.inference_mode():
-            yield
-        return
-    # no_grad, not inference_mode: autocast caches the weights' bfloat16 copies only outside it
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        yield
+    precision = "bfloat16" if mode == "sequence-bf16" else "float32"
+    return inference_precision(precision, torch.device("cpu"))
 
 
 def make_runner(model: FlowDepthNet, mode: str, height: int, width: int):

@@ -7,7 +7,8 @@ trained), ``predict(fast=True)`` ("fast") and ``predict_sequence`` over 4 frames
 time per pair), both in channels_last like ``bench_model.py``, at batch 1, calling them in turn
 each round. It prints medians, FPS and each one's speed relative to variant I in float32.
 Float32 runs under ``torch.inference_mode``; ``--precision float32,bfloat16`` adds every case
-again under ``torch.no_grad`` and ``torch.autocast("cpu", torch.bfloat16)`` (bfloat16
+again under ``torch.no_grad`` and ``torch.autocast("cpu", torch.bfloat16)``
+(``flowdepth.apps.predict.inference_precision``: bfloat16
 convolutions; flows, cost volumes and warps stay float32; one autocast region per call, so each
 call casts the weights once).
 ``bench_model.py`` has the full grid (variant V, both sizes, time shares, peak RSS, training step).
@@ -16,7 +17,7 @@ call casts the weights once).
 from __future__ import annotations
 
 import argparse
-import contextlib
+import functools
 import os
 import statistics
 import time
@@ -24,20 +25,17 @@ import time
 import torch
 from bench_ops import cpu_model
 
+from flowdepth.apps.predict import PRECISIONS as INFERENCE_PRECISIONS
+from flowdepth.apps.predict import inference_precision
 from flowdepth.models import FlowDepthNet, ModelConfig
 
 SEQUENCE_FRAMES = 4
 
 
-@contextlib.contextmanager
-def bfloat16_autocast():
-    # no_grad, not inference_mode: inside inference_mode autocast does not cache the bfloat16
-    # copies of the weights and casts every weight again on every call
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        yield
-
-
-PRECISIONS = {"float32": torch.inference_mode, "bfloat16": bfloat16_autocast}
+PRECISIONS = {
+    precision: functools.partial(inference_precision, precision, torch.device("cpu"))
+    for precision in INFERENCE_PRECISIONS
+}
 
 
 def main(argv=None) -> int:

@@ -84,7 +84,7 @@ def shares_table(rows: list[dict]) -> list[str]:
         ]
         for r in ordered
     ]
-    return _table(header, body)
+    return [f"At {fewest} thread{'s' if fewest > 1 else ''}:", ""] + _table(header, body)
 
 
 def rss_table(rows: list[dict]) -> list[str]:
@@ -115,7 +115,7 @@ def markdown(data: dict) -> str:
     ]
     sections = [
         ("Inference, batch 1 (FPS: median of 3 rounds, best in brackets)", "fps", inference_table),
-        ("Where the time goes (1 thread)", "conv_share", shares_table),
+        ("Where the time goes", "conv_share", shares_table),
         ("Peak resident memory of one predict (fresh process, 1 thread)", "peak_rss_mib", rss_table),
         ("Training step (forward with backward flow, loss, backward, Adam, EMA)", "step_s",
          training_table),

@@ -16,6 +16,7 @@ from flowdepth.apps.predict import frame_pairs, predict_paths
 from flowdepth.cli import build_parser, main
 from flowdepth.data.flow_io import read_flo
 from flowdepth.data.png import read_png
+from flowdepth.viz import save_png
 
 TINY = DemoSettings(
     height=64,
@@ -128,6 +129,19 @@ def test_predict_folder_equals_pairwise_and_bfloat16_stays_close(demo_run, tmp_p
         assert np.abs(disp_low - disp).mean() <= 0.05 * np.abs(disp).mean()
     with pytest.raises(ValueError, match="precision must be one of"):
         predict_paths([str(drive)], result["checkpoint"], tmp_path / "x", "float16")
+
+
+def test_predict_folder_rejects_frames_of_another_size(demo_run, tmp_path):
+    out, result = demo_run
+    drive = next((out / "data" / "raw").glob("*/*_sync/image_02/data"))
+    frames = sorted(drive.glob("*.png"))[:2]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for index, frame in enumerate(frames):
+        image = read_png(frame)
+        save_png(folder / f"{index:03d}.png", image if index == 0 else image[:, :-8])
+    with pytest.raises(ValueError, match="differs in size"):
+        predict_paths([str(folder)], result["checkpoint"], tmp_path / "out")
 
 
 def test_find_dataset_roots_rejects_unknown_folder(tmp_path):

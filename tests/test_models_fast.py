@@ -132,12 +132,58 @@ def test_predict_sequence_equals_pairwise_predict(variant):
     assert (pairwise[0].flow[1] - pairwise[2].flow[1]).abs().max() > 1e-4
 
 
+def test_iter_predict_sequence_reads_one_frame_ahead():
+    model = build("VI")
+    sequence = frames(4)
+    pulled = []
+
+    def source():
+        for frame in sequence:
+            pulled.append(frame)
+            yield frame
+
+    with torch.inference_mode():
+        outputs = model.iter_predict_sequence(source())
+        first = next(outputs)
+        assert len(pulled) == 2
+        rest = list(outputs)
+        assert list(model.iter_predict_sequence(iter(sequence[:1]))) == []
+        expected = model.predict(sequence[0], sequence[1])
+    assert len(rest) == 2 and len(pulled) == 4
+    assert_outputs_close(first, expected)
+
+
 def test_predict_sequence_checks_its_frames():
     model = build("II")
     with pytest.raises(ValueError, match="at least 2 frames"):
         model.predict_sequence(frames(1))
     with pytest.raises(ValueError, match="differ in shape"):
         model.predict_sequence([torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 96)])
+    with pytest.raises(ValueError, match="multiples of 32"):
+        list(model.iter_predict_sequence([torch.rand(1, 3, 64, 70)]))
+
+
+def test_fast_predict_of_a_model_built_under_inference_mode():
+    """Parameters created under inference_mode have no version counter; the weight cache must
+    step aside instead of failing."""
+    with torch.inference_mode():
+        model = build("VI")
+        image_t, image_t1 = frames(2)
+        assert_outputs_close(
+            model.predict(image_t, image_t1), model.predict(image_t, image_t1, fast=False)
+        )
+
+
+def test_stacked_forward_compiles_fullgraph_after_the_cache_is_filled():
+    torch.manual_seed(0)
+    estimator = DenseFlowEstimator(81 + 32 + 4, upsample=True).eval()
+    x, up_flow = torch.randn(1, 81 + 32 + 4, 6, 10), torch.randn(1, 2, 6, 10)
+    with torch.no_grad():
+        expected = stacked_dense_forward(estimator, x, up_flow, upsample_size=(12, 20))
+        compiled = torch.compile(stacked_dense_forward, fullgraph=True, backend="eager")
+        got = compiled(estimator, x, up_flow, upsample_size=(12, 20))
+    for a, b in zip(got, expected, strict=True):
+        torch.testing.assert_close(a, b, **TOLERANCE)
 
 
 def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:
@@ -153,6 +199,10 @@ def test_predict_under_bfloat16_autocast_stays_close_to_float32(variant):
         expected = model.predict_sequence(sequence)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             got = model.predict_sequence(sequence)
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            plain = model.predict(sequence[0], sequence[1], fast=False)
+    # flows are in pixels and stay float32 at every level, in both paths
+    assert all(flow.dtype == torch.float32 for flow in plain.flow)
     for pair_got, pair_expected in zip(got, expected, strict=True):
         for flow, flow_expected in zip(pair_got.flow, pair_expected.flow, strict=True):
             assert flow.dtype == torch.float32 and flow.shape == flow_expected.shape

@@ -31,7 +31,7 @@ OPS = {
     ),
 }
 # What a network under CPU autocast hands the ops: convolution outputs in bfloat16 next to
-# float32 tensors (flows upsampled by float32 ops, masks from a sigmoid).
+# float32 tensors (flows, which the model keeps in float32, and cost volumes).
 LOW = torch.bfloat16
 MIXED = {"f1": LOW, "f2": torch.float32, "flow": torch.float32, "m1": LOW, "m2": torch.float32}
 

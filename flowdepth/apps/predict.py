@@ -55,8 +55,8 @@ def inference_precision(precision: str, device: torch.device) -> Iterator[None]:
         with torch.inference_mode():
             yield
         return
-    # no_grad rather than inference_mode: autocast caches the weights' bfloat16 copies only
-    # outside inference_mode
+    # no_grad rather than inference_mode: autocast keeps the bfloat16 copy of a weight for the
+    # rest of the region only for weights that require grad, and never under inference_mode
     with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
         yield
 

@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .layers import autocast_disabled_for
+
 
 class Conv3x3(nn.Module):
     """Reflection-padded 3x3 convolution."""
@@ -27,13 +29,9 @@ class Conv3x3(nn.Module):
         self.conv = nn.Conv2d(in_channels, out_channels, 3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        device = x.device.type
-        if torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device):
-            # Padding only moves values. Autocast would run it in float32 (reflection padding
-            # is on its float32 list): two casts of a tensor at up to full resolution.
-            with torch.autocast(device, enabled=False):
-                x = self.pad(x)
-        else:
+        # Padding only moves values. Autocast would run it in float32 (reflection padding is on
+        # its float32 list): two casts of a tensor at up to full resolution.
+        with autocast_disabled_for(x):
             x = self.pad(x)
         return self.conv(x)
 

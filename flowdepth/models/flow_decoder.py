@@ -10,7 +10,15 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .layers import LEAKY_SLOPE, bilinear_deconv, conv_leaky, crop_to, kaiming_init
+from .layers import (
+    LEAKY_SLOPE,
+    autocast_disabled_for,
+    bilinear_deconv,
+    conv_leaky,
+    crop_to,
+    float32_flow,
+    kaiming_init,
+)
 
 DENSE_CHANNELS = (128, 128, 96, 64, 32)
 CONTEXT_CHANNELS = (128, 128, 128, 96, 64, 32)
@@ -60,7 +68,7 @@ class DenseFlowEstimator(nn.Module):
         """
         for conv in self.dense:
             x = torch.cat([conv(x), x], dim=1)
-        flow = self.predict_flow(x)
+        flow = float32_flow(self.predict_flow(x))
         if up_flow is not None:
             flow = flow + up_flow
         return flow, x
@@ -73,9 +81,15 @@ class DenseFlowEstimator(nn.Module):
         Returns:
             up_flow: (N, 2, *size) in pixels of the finer level; up_feat: (N, 2, *size).
         """
+        return self.upsample_flow(flow, size), crop_to(self.upfeat(features), size)
+
+    def upsample_flow(self, flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """The flow half of :meth:`upsample`: ``(N, 2, h, w)`` -> ``(N, 2, *size)`` in pixels of
+        the finer level, in ``flow``'s precision (float32 under autocast: see ``float32_flow``)."""
         if self.upflow is None or self.upfeat is None:
             raise RuntimeError("this estimator is the finest level and has no upsampling")
-        return crop_to(self.upflow(flow), size), crop_to(self.upfeat(features), size)
+        with autocast_disabled_for(flow):
+            return crop_to(self.upflow(flow), size)
 
 
 class ContextNetwork(nn.Module):

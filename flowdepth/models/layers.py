@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -47,6 +49,30 @@ def bilinear_deconv(channels: int, value_scale: float = 1.0) -> nn.ConvTranspose
             deconv.weight[c, c] = kernel
         deconv.bias.zero_()
     return deconv
+
+
+def autocast_enabled_for(tensor: torch.Tensor) -> bool:
+    """``torch.autocast`` is on for ``tensor``'s device (``False`` on devices it does not know)."""
+    device = tensor.device.type
+    return torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device)
+
+
+def autocast_disabled_for(tensor: torch.Tensor) -> contextlib.AbstractContextManager:
+    """A context that switches autocast off for ``tensor``'s device where it is on."""
+    if autocast_enabled_for(tensor):
+        return torch.autocast(tensor.device.type, enabled=False)
+    return contextlib.nullcontext()
+
+
+def float32_flow(flow: torch.Tensor) -> torch.Tensor:
+    """Under autocast, a flow predicted by a low-precision convolution, cast up to float32.
+
+    Flows are in pixels: bfloat16 would round a 50 px flow to 0.25 px, and every level warps by
+    and adds onto the coarser flow. Outside autocast ``flow`` is returned as it is.
+    """
+    if flow.dtype in (torch.float16, torch.bfloat16) and autocast_enabled_for(flow):
+        return flow.float()
+    return flow
 
 
 def crop_to(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

@@ -118,6 +118,8 @@ class FlowDepthNet(nn.Module):
         frames = list(frames)
         if len(frames) < 2:
             raise ValueError(f"predict_sequence needs at least 2 frames, got {len(frames)}")
+        for image_t, image_t1 in zip(frames[:-1], frames[1:], strict=True):
+            check_image_pair(image_t, image_t1)  # all of them before any work
         return list(self.iter_predict_sequence(frames, fast))
 
     def iter_predict_sequence(
@@ -132,7 +134,7 @@ class FlowDepthNet(nn.Module):
         previous_image, previous = None, None
         for image_t1 in frames:
             if previous_image is None:
-                check_image_pair(image_t1, image_t1)
+                check_image_pair(image_t1, image_t1)  # the first frame on its own
                 previous_image, previous = image_t1, encode(image_t1)
                 continue
             check_image_pair(previous_image, image_t1)

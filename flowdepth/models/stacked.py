@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .flow_decoder import DENSE_CHANNELS, ContextNetwork, DenseFlowEstimator
-from .layers import LEAKY_SLOPE, crop_to
+from .layers import LEAKY_SLOPE, autocast_enabled_for, crop_to, float32_flow
 
 # ConvTranspose2d(k=4, s=2, p=1): output row 2m + a reads input row m + d with kernel row
 # ``a + 1 - 2d``; the two (d, kernel row) taps of each phase a.
@@ -73,11 +73,22 @@ def _block(weight: torch.Tensor, layers_before: int, source: int, x0_channels: i
 @dataclass(frozen=True)
 class StackedWeights:
     """Per source block (x0, y_0 .. y_4): one conv weight for every consumer of the block, its
-    split sizes, and (x0 block only) the consumers' biases."""
+    split sizes, and (x0 block only) the consumers' biases. ``final_consumers`` counts the
+    consumers that read every block: the flow predictor, then the first context conv and the
+    feature deconvolution where present."""
 
     weights: list[torch.Tensor]
     biases: list[torch.Tensor | None]
     sizes: list[list[int]]
+    final_consumers: int
+
+    def to(self, dtype: torch.dtype) -> StackedWeights:
+        return StackedWeights(
+            [w.to(dtype) for w in self.weights],
+            [None if b is None else b.to(dtype) for b in self.biases],
+            self.sizes,
+            self.final_consumers,
+        )
 
 
 def stacked_weights(
@@ -103,36 +114,34 @@ def stacked_weights(
         sizes.append([p.shape[0] for p in parts])
         # every consumer reads x0, so the x0 block's convolution adds all the biases
         biases.append(torch.cat([b for _, b in dense + final_consumers]) if source < 0 else None)
-    return StackedWeights(weights, biases, sizes)
+    return StackedWeights(weights, biases, sizes, len(final_consumers))
 
 
 def _cached_stacked_weights(
     estimator: DenseFlowEstimator, context: ContextNetwork | None, upsample: bool, x0: torch.Tensor
 ) -> StackedWeights:
-    """``stacked_weights`` built once per weight version and compute dtype (inference only).
+    """``stacked_weights`` built once per weight version and compute dtype, for calls without
+    gradients.
 
-    Under autocast the cache holds the weights already cast to the autocast dtype: autocast
-    itself does not cache casts of these non-leaf tensors (nor of any weight under
-    ``inference_mode``) and would cast them on every call.
+    The cache lives on ``estimator``, one entry per (context, upsample), and is rebuilt when a
+    parameter's storage, in-place version, the compute dtype or the device changes. Changes made
+    through ``parameter.data`` do not move the version counter: after those, delete
+    ``estimator._stacked_cache``. Under autocast the entry holds the weights already cast to the
+    autocast dtype; autocast would cast these non-leaf tensors again on every call.
     """
-    device = x0.device.type
-    dtype = x0.dtype
-    if torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device):
-        dtype = torch.get_autocast_dtype(device)
-    modules = [estimator] if context is None else [estimator, context]
-    version = tuple((p.data_ptr(), p._version) for m in modules for p in m.parameters())
-    key = (id(context), upsample, dtype, x0.device)
+    parameters = [p for m in (estimator, context) if m is not None for p in m.parameters()]
+    if torch.compiler.is_compiling() or any(p.is_inference() for p in parameters):
+        # a traced graph cannot compare data pointers, and inference tensors (parameters
+        # created under inference_mode) have no version counter to invalidate on
+        return stacked_weights(estimator, context, upsample)
+    dtype = torch.get_autocast_dtype(x0.device.type) if autocast_enabled_for(x0) else x0.dtype
+    token = (dtype, x0.device, tuple((p.data_ptr(), p._version) for p in parameters))
     cache = estimator.__dict__.setdefault("_stacked_cache", {})
-    entry = cache.get(key)
-    if entry is None or entry[0] != version:
+    entry = cache.get((id(context), upsample))
+    if entry is None or entry[0] != token:
         with torch.inference_mode(False), torch.no_grad():
-            built = stacked_weights(estimator, context, upsample)
-            built = StackedWeights(
-                [w.to(dtype) for w in built.weights],
-                [None if b is None else b.to(dtype) for b in built.biases],
-                built.sizes,
-            )
-        cache[key] = entry = (version, built)
+            entry = (token, stacked_weights(estimator, context, upsample).to(dtype))
+        cache[(id(context), upsample)] = entry
     return entry[1]
 
 
@@ -155,8 +164,9 @@ def stacked_dense_forward(
     Returns:
         flow (N, 2, h, w), and up_flow, up_feat (N, 2, *upsample_size) or ``None, None``.
 
-    With gradients disabled the regrouped weights are cached on ``estimator`` (rebuilt when a
-    parameter changes); with gradients on they are rebuilt each call and stay differentiable.
+    With gradients disabled the regrouped weights are cached on ``estimator`` (see
+    ``_cached_stacked_weights``); with gradients on they are rebuilt each call and stay
+    differentiable.
     """
     upsample = upsample_size is not None
     if torch.is_grad_enabled():
@@ -164,12 +174,12 @@ def stacked_dense_forward(
     else:
         stacked = _cached_stacked_weights(estimator, context, upsample, x0)
     layers = len(estimator.dense)
-    finals: list[torch.Tensor | None] = [None] * (len(stacked.sizes[-1]))
+    finals: list[torch.Tensor | None] = [None] * stacked.final_consumers
     pending: list[torch.Tensor | None] = [None] * layers
     source = x0
-    for index, source_index in enumerate(range(-1, layers)):
-        out = F.conv2d(source, stacked.weights[index], stacked.biases[index], padding=1)
-        pieces = torch.split(out, stacked.sizes[index], dim=1)
+    for block, source_index in enumerate(range(-1, layers)):
+        out = F.conv2d(source, stacked.weights[block], stacked.biases[block], padding=1)
+        pieces = torch.split(out, stacked.sizes[block], dim=1)
         for offset, k in enumerate(range(source_index + 1, layers)):
             piece = pieces[offset]
             pending[k] = piece if pending[k] is None else pending[k].add_(piece)
@@ -180,8 +190,7 @@ def stacked_dense_forward(
             source = F.leaky_relu(pending[k], LEAKY_SLOPE)
             pending[k] = None
 
-    # under autocast the convolutions return bfloat16; flows in pixels stay in x0's precision
-    flow = finals[0].to(torch.promote_types(finals[0].dtype, x0.dtype))
+    flow = float32_flow(finals[0])
     if up_flow is not None:
         flow = flow + up_flow
     if context is not None:
@@ -190,4 +199,4 @@ def stacked_dense_forward(
     if not upsample:
         return flow, None, None
     up_feat = F.pixel_shuffle(finals[-1], 2)
-    return flow, crop_to(estimator.upflow(flow), upsample_size), crop_to(up_feat, upsample_size)
+    return flow, estimator.upsample_flow(flow, upsample_size), crop_to(up_feat, upsample_size)
