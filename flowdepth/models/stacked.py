@@ -123,8 +123,9 @@ def _cached_stacked_weights(
     """``stacked_weights`` built once per weight version and compute dtype, for calls without
     gradients.
 
-    The cache lives on ``estimator``, one entry per (context, upsample), and is rebuilt when a
-    parameter's storage, in-place version, the compute dtype or the device changes. Changes made
+    The cache is one entry on ``estimator`` (each estimator runs with one context / upsample
+    setting), rebuilt when that setting, a parameter's storage or in-place version, the compute
+    dtype or the device changes. Changes made
     through ``parameter.data`` do not move the version counter: after those, delete
     ``estimator._stacked_cache``. Under autocast the entry holds the weights already cast to the
     autocast dtype; autocast would cast these non-leaf tensors again on every call.
@@ -135,13 +136,13 @@ def _cached_stacked_weights(
         # created under inference_mode) have no version counter to invalidate on
         return stacked_weights(estimator, context, upsample)
     dtype = torch.get_autocast_dtype(x0.device.type) if autocast_enabled_for(x0) else x0.dtype
-    token = (dtype, x0.device, tuple((p.data_ptr(), p._version) for p in parameters))
-    cache = estimator.__dict__.setdefault("_stacked_cache", {})
-    entry = cache.get((id(context), upsample))
+    versions = tuple((p.data_ptr(), p._version) for p in parameters)
+    token = (id(context), upsample, dtype, x0.device, versions)
+    entry = estimator.__dict__.get("_stacked_cache")
     if entry is None or entry[0] != token:
         with torch.inference_mode(False), torch.no_grad():
             entry = (token, stacked_weights(estimator, context, upsample).to(dtype))
-        cache[(id(context), upsample)] = entry
+        estimator.__dict__["_stacked_cache"] = entry
     return entry[1]
 
 
