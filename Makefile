@@ -23,7 +23,9 @@ demo: $(STAMP)
 	$(BIN)/flowdepth demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest tests benchmarks -q --benchmark-disable
+	# FLOWDEPTH_REQUIRE_CPP=1: a C++ extension that did not build fails the run instead of
+	# skipping every C++ test.
+	FLOWDEPTH_REQUIRE_CPP=1 $(BIN)/python -m pytest tests benchmarks -q --benchmark-disable
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest tests -q -m "not slow"

@@ -3,7 +3,8 @@
 Auto order: CPU tensors -> ``cpp`` then ``reference``; CUDA tensors -> ``triton`` then
 ``reference``; any other device -> ``reference``. ``FLOWDEPTH_OPS_BACKEND=reference|cpp|triton``
 forces one backend (read on every call); a forced backend that cannot take the inputs raises
-instead of falling back. When the C++ extension is missing the reference runs, with one warning.
+instead of falling back. When the C++ extension is missing the reference runs, with one warning
+(with ``FLOWDEPTH_REQUIRE_CPP=1`` importing flowdepth_ops fails instead, see ``_extension``).
 
 The Triton backend (``flowdepth_ops.triton``) is imported only when a CUDA tensor arrives or
 it is forced, so CPU-only paths never touch triton.

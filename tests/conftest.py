@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from ops_samples import BACKENDS_ON_CPU, CPP_BUILT, use_backend
+from ops_samples import BACKENDS_ON_CPU, require_cpp, use_backend
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -22,9 +22,10 @@ def shared_data() -> Path:
 
 @pytest.fixture(params=BACKENDS_ON_CPU)
 def backend(request):
-    """Each CPU backend of flowdepth_ops in turn, forced for the test (cpp skips when not built)."""
-    if request.param == "cpp" and not CPP_BUILT:
-        pytest.skip("flowdepth_ops._C is not built")
+    """Each CPU backend of flowdepth_ops in turn, forced for the test (cpp skips when not built,
+    and fails instead under FLOWDEPTH_REQUIRE_CPP=1)."""
+    if request.param == "cpp":
+        require_cpp()
     with use_backend(request.param):
         yield request.param
 

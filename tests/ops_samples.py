@@ -15,13 +15,25 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
 import torch
 
 from flowdepth_ops import _extension
 
 CPP_BUILT = _extension.LOADED
+# FLOWDEPTH_REQUIRE_CPP=1 (CI): a C++ test must fail, not skip, when the backend is missing.
+CPP_REQUIRED = _extension.required()
 BACKENDS_ON_CPU = ("cpp", "reference")
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def require_cpp() -> None:
+    """Skips the calling test when flowdepth_ops._C is not loaded; fails it instead under
+    FLOWDEPTH_REQUIRE_CPP=1, where a skipped C++ test would hide a broken build."""
+    if not CPP_BUILT:
+        if CPP_REQUIRED:
+            pytest.fail(f"FLOWDEPTH_REQUIRE_CPP is set but {_extension.STATUS}")
+        pytest.skip("flowdepth_ops._C is not built")
 
 
 def run_python(

@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 import flowdepth_ops
 from flowdepth_ops import (
+    _extension,
     backward_warp,
     backward_warp_mask,
     correlation,
@@ -56,6 +57,7 @@ def test_properties_in_a_subprocess():
             "-x",
             "-p",
             "no:cacheprovider",
+            "-rs",
             __file__,
             "-k",
             "child",
@@ -69,6 +71,9 @@ def test_properties_in_a_subprocess():
     report = child.stdout[-6000:] + child.stderr[-3000:]
     assert child.returncode == 0, f"child pytest exited with {child.returncode}:\n{report}"
     assert " passed" in child.stdout and " failed" not in child.stdout, report
+    if _extension.required():
+        # A skip means the properties compared the reference with itself (see the last test).
+        assert " skipped" not in child.stdout, report
 
 
 # --- input builders -----------------------------------------------------------------------------
@@ -462,10 +467,59 @@ def test_child_half_precision_matches_or_is_refused_by_name(dtype, seed):
 
 @in_child
 def test_child_cpp_backend_is_the_one_under_test():
-    """The properties above exercise the C++ path when it is built (else the reference)."""
+    """The properties above exercise the C++ path when it is built (else the reference, and
+    this test skips): each public op, called as they call it, runs its C++ operator. Under
+    FLOWDEPTH_REQUIRE_CPP=1 running anything else is a failure (and the parent refuses skips)."""
     backends = flowdepth_ops.available_backends()
     assert backends["reference"][0]
-    if os.environ.get("FLOWDEPTH_OPS_BACKEND", "") not in ("", "cpp"):
+    required = _extension.required()
+    forced = os.environ.get("FLOWDEPTH_OPS_BACKEND", "").strip().lower()
+    if forced not in ("", "auto", "cpp"):
+        assert not required, f"FLOWDEPTH_REQUIRE_CPP is set but FLOWDEPTH_OPS_BACKEND={forced}"
         pytest.skip("another backend is forced")
     if not backends["cpp"][0]:
+        assert not required, f"FLOWDEPTH_REQUIRE_CPP is set: {backends['cpp'][1]}"
         pytest.skip(f"C++ extension not built: {backends['cpp'][1]}")
+    g = torch.Generator().manual_seed(0)
+    shape = (1, 3, 4, 5)
+    f1, f2 = make(shape, torch.float32, "contiguous", g), make(shape, torch.float32, "strided", g)
+    flow = make((1, 2, 4, 5), torch.float32, "channels_last", g)
+    masks = make((1, 2, 4, 5), torch.float32, "contiguous", g)
+    f1, f2, flow, masks = (t.requires_grad_(True) for t in (f1, f2, flow, masks))
+    calls = [  # (public call, the C++ operators its forward and backward must run)
+        (lambda: correlation(f1, f2, 2), ["correlation_forward", "correlation_backward"]),
+        (
+            lambda: backward_warp(f1, flow, "border"),
+            ["backward_warp_forward", "backward_warp_backward"],
+        ),
+        (lambda: backward_warp_mask(flow), ["backward_warp_mask"]),
+        (
+            lambda: dual_head_product(f1, masks),
+            ["dual_head_product_forward", "dual_head_product_backward"],
+        ),
+        (
+            lambda: dual_head_correlation(f1, masks, f2, masks, 1),
+            ["dual_head_correlation_forward", "dual_head_correlation_backward"],
+        ),
+        (
+            lambda: warp_correlation(f1, f2, flow, 1),
+            [
+                "backward_warp_forward",
+                "backward_warp_backward",
+                "correlation_forward",
+                "correlation_backward",
+            ],
+        ),
+        (
+            lambda: spatial_correlation_sample(f1, f2, patch_size=3),
+            ["correlation_forward", "correlation_backward"],
+        ),
+    ]
+    for call, ops in calls:
+        with torch.profiler.profile() as profile:
+            out = call()
+            if out.requires_grad:
+                out.sum().backward()
+        names = {event.name for event in profile.events()}
+        missing = [op for op in ops if f"flowdepth_ops::{op}" not in names]
+        assert not missing, f"{missing} did not run; ran {sorted(names)}"

@@ -241,6 +241,8 @@ def _cpp_available() -> tuple[bool, str]:
 def test_reference_and_cpp_backends_agree(models, variant, monkeypatch):
     ok, why = _cpp_available()
     if not ok:
+        if flowdepth_ops._extension.required():  # CI: a skip here would hide a broken build
+            pytest.fail(f"FLOWDEPTH_REQUIRE_CPP is set but the C++ backend is unavailable: {why}")
         pytest.skip(f"C++ backend unavailable: {why}")
     model = models[variant].train()
     images = image_pair(1, 64, 64)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 
 import pytest
 import torch
 from ops_samples import (
     CPP_BUILT,
+    CPP_REQUIRED,
     leaf_copies,
     make,
     make_masks,
@@ -21,16 +23,74 @@ from flowdepth_ops import _dispatch, reference
 
 needs_cpp = pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
 
+# Makes `import flowdepth_ops._C` fail in a child interpreter, as on a machine without the build.
+BLOCK_EXTENSION = """
+import importlib.abc, sys
+class BlockExtension(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "flowdepth_ops._C":
+            raise ImportError("not built (blocked by the test)")
+sys.meta_path.insert(0, BlockExtension())
+"""
+
+
+def _cpu_kernels_registered() -> bool:
+    """Whether the C++ operators exist with CPU kernels, asked of torch's dispatcher (not of
+    the flag the backend reports)."""
+    try:
+        torch.ops.flowdepth_ops.correlation_forward  # noqa: B018 - raises when not registered
+    except AttributeError:
+        return False
+    return torch._C._dispatch_has_kernel_for_dispatch_key(
+        "flowdepth_ops::correlation_forward", "CPU"
+    )
+
 
 def test_available_backends_explain_themselves():
     backends = flowdepth_ops.available_backends()
     assert set(backends) == {"cpp", "triton", "reference"}
     assert backends["reference"][0] is True
-    assert backends["cpp"][0] is CPP_BUILT
     for available, reason in backends.values():
         assert isinstance(available, bool) and reason
+    cpp_available, why = backends["cpp"]
+    assert cpp_available is _cpu_kernels_registered(), why
+    assert cpp_available is ("flowdepth_ops._C" in sys.modules), why
+    if CPP_REQUIRED:
+        assert cpp_available, f"FLOWDEPTH_REQUIRE_CPP is set but the C++ backend is not: {why}"
+    if not cpp_available:
+        assert "pip install -e . --no-build-isolation" in why, why
+    # CPU float32 runs on C++ exactly when it is available
+    f = make((1, 2, 3, 3))
+    chosen = _dispatch.select("correlation", f, f)
+    assert chosen is (
+        _dispatch.CPP.implementation("correlation") if cpp_available else reference.correlation
+    )
     if not torch.cuda.is_available():
         assert backends["triton"][0] is False and "CUDA" in backends["triton"][1]
+
+
+def test_required_extension_that_does_not_load_fails_the_import():
+    """FLOWDEPTH_REQUIRE_CPP=1 turns the silent fallback to the reference into an ImportError
+    that says why; "0" keeps the fallback."""
+    code = (
+        BLOCK_EXTENSION + "import flowdepth_ops\nprint(flowdepth_ops.available_backends()['cpp'])"
+    )
+    required = run_python(code, env={"FLOWDEPTH_REQUIRE_CPP": "1"})
+    assert required.returncode != 0, required.stdout
+    last_line = required.stderr.strip().splitlines()[-1]
+    assert last_line.startswith("ImportError: FLOWDEPTH_REQUIRE_CPP=1 requires the C++ backend")
+    assert "blocked by the test" in last_line and "pip install -e ." in last_line
+    optional = run_python(code, env={"FLOWDEPTH_REQUIRE_CPP": "0"})
+    assert optional.returncode == 0 and "(False, " in optional.stdout, optional.stderr
+
+
+@needs_cpp
+def test_required_extension_that_loads_imports_normally():
+    done = run_python(
+        "import flowdepth_ops\nprint(flowdepth_ops.available_backends()['cpp'][0])",
+        env={"FLOWDEPTH_REQUIRE_CPP": "1"},
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "True", done.stderr
 
 
 def test_unknown_backend_name_is_rejected(monkeypatch):
