@@ -7,6 +7,7 @@
 #include <Python.h>
 #include <torch/library.h>
 
+#include "cpu/kernel_info.h"
 #include "cpu/parallel_info.h"
 
 extern "C" {
@@ -37,4 +38,7 @@ TORCH_LIBRARY(flowdepth_ops, m) {
         " -> (Tensor, Tensor)");
   // Diagnostic: distinct threads that at::parallel_for used (1 if built without OpenMP).
   m.def("_parallel_workers(int num_tasks) -> int", &flowdepth_ops::parallel_workers);
+  // Diagnostic: the correlation kernel variant (FLOWDEPTH_OPS_CPU_ISA cap, CPU features) that
+  // the latest call ran, "none" if none since the previous query.
+  m.def("_last_kernel_isa() -> str", &flowdepth_ops::last_kernel_isa);
 }

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import platform
+from pathlib import Path
+
 import pytest
 import torch
 from ops_samples import (
     CPP_BUILT,
     assert_matches_reference,
     make,
+    require_cpp,
     run_python,
     use_backend,
 )
@@ -132,18 +136,46 @@ def test_bfloat16_accumulates_in_float32():
     assert torch.equal(out, torch.full_like(out, 1 + 2**-7))
 
 
-@needs_cpp
-@pytest.mark.parametrize("isa", ["generic", "avx2", "avx512"])
+ISA_ORDER = ("generic", "avx2", "avx512")
+
+
+def widest_isa_of_this_cpu() -> str:
+    """The widest kernel build this CPU can run, from the flags the kernel dispatch checks, as
+    /proc/cpuinfo lists them (not as the extension sees them)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return "generic"
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        pytest.skip("needs /proc/cpuinfo to know which instructions this CPU has")
+    flags = set(next(line for line in text.splitlines() if line.startswith("flags")).split())
+    if not {"avx2", "fma"} <= flags:
+        return "generic"
+    return "avx512" if {"avx512f", "avx512vl", "avx512bw", "avx512dq"} <= flags else "avx2"
+
+
+@pytest.mark.parametrize("isa", ISA_ORDER)
 def test_every_kernel_variant_matches_reference(isa):
     """FLOWDEPTH_OPS_CPU_ISA caps the kernel build (portable / AVX2 / AVX-512) that runs; each
     matches the reference in float32, float64 and bfloat16, with several lane-vector tails
     (widths 21, 37), a patch wider than one register group of columns (max displacement 5 gives
     11 columns: a group of 9 and one of 2), dilation, and the fused dual-head op. On a CPU
-    without the requested instructions this checks the widest variant it has."""
+    without the requested instructions this checks the widest variant it has. After every
+    forward and backward the extension reports which build ran: the requested one (or the
+    widest this CPU has), never another."""
+    require_cpp()
+    widest = widest_isa_of_this_cpu()
+    expected = ISA_ORDER[min(ISA_ORDER.index(isa), ISA_ORDER.index(widest))]
     done = run_python(
-        """
+        f"""
         import torch, flowdepth_ops
         from flowdepth_ops import reference
+
+        def ran():
+            variant = torch.ops.flowdepth_ops._last_kernel_isa()
+            assert variant == {expected!r}, f"ran the {{variant}} kernels, expected {expected}"
+
+        assert torch.ops.flowdepth_ops._last_kernel_isa() == "none"
         torch.manual_seed(0)
         cases = [((2, 6, 7, 21), 3, 1), ((1, 9, 5, 37), 5, 1), ((1, 4, 9, 23), 2, 3)]
         for dtype, tol in [(torch.float32, 1e-5), (torch.float64, 1e-12), (torch.bfloat16, 2e-2)]:
@@ -151,20 +183,24 @@ def test_every_kernel_variant_matches_reference(isa):
                 f1, f2 = (torch.randn(*shape, dtype=dtype, requires_grad=True) for _ in range(2))
                 wide = torch.float64 if dtype == torch.float64 else torch.float32
                 out = flowdepth_ops.correlation(f1, f2, md, dp)
+                ran()
                 expected = reference.correlation(f1.to(wide), f2.to(wide), md, dp)
                 torch.testing.assert_close(out.to(wide), expected, rtol=tol, atol=tol)
                 weight = torch.randn(out.shape, dtype=wide)
                 grads = torch.autograd.grad(out, (f1, f2), weight.to(dtype))
+                ran()
                 expected_grads = torch.autograd.grad(expected, (f1, f2), weight)
                 for g, e in zip(grads, expected_grads):
                     torch.testing.assert_close(g.to(wide), e.to(wide), rtol=tol, atol=tol)
         f1, f2 = (torch.randn(2, 6, 7, 21, requires_grad=True) for _ in range(2))
         m1, m2 = (torch.rand(2, 2, 7, 21, requires_grad=True) for _ in range(2))
         out = flowdepth_ops.dual_head_correlation(f1, m1, f2, m2, 2, 2)
+        ran()
         expected = reference.dual_head_correlation(f1, m1, f2, m2, 2, 2)
         torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
         weight = torch.randn(out.shape)
         grads = torch.autograd.grad(out, (f1, m1, f2, m2), weight)
+        ran()
         for g, e in zip(grads, torch.autograd.grad(expected, (f1, m1, f2, m2), weight)):
             torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-6)
         print("ok")

@@ -10,6 +10,8 @@
 // zeros, so NaN/Inf in f1 propagate exactly as in the padded reference.
 #include <torch/library.h>
 
+#include <atomic>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -21,6 +23,7 @@
 
 #include "common.h"
 #include "correlation_geometry.h"
+#include "kernel_info.h"
 
 namespace flowdepth_ops {
 namespace {
@@ -71,20 +74,31 @@ Isa kernel_isa() {
 #endif
 }
 
+// The variant the latest kernel call ran, -1 for none since the last query: what
+// last_kernel_isa() reports, so tests can tell which build of the kernels they checked.
+std::atomic<int> last_isa{-1};
+
+void ran(Isa isa) { last_isa.store(static_cast<int>(isa), std::memory_order_relaxed); }
+
 #ifdef FLOWDEPTH_OPS_HAVE_X86_VARIANTS
 #define FLOWDEPTH_OPS_KERNEL(name, ...)                  \
   switch (kernel_isa()) {                                \
     case Isa::kAvx512:                                   \
+      ran(Isa::kAvx512);                                 \
       avx512::name(__VA_ARGS__);                         \
       break;                                             \
     case Isa::kAvx2:                                     \
+      ran(Isa::kAvx2);                                   \
       avx2::name(__VA_ARGS__);                           \
       break;                                             \
     default:                                             \
+      ran(Isa::kGeneric);                                \
       generic::name(__VA_ARGS__);                        \
   }
 #else
-#define FLOWDEPTH_OPS_KERNEL(name, ...) generic::name(__VA_ARGS__)
+#define FLOWDEPTH_OPS_KERNEL(name, ...) \
+  ran(Isa::kGeneric);                   \
+  generic::name(__VA_ARGS__)
 #endif
 
 CorrelationGeometry check_correlation_args(const at::Tensor& f1, const at::Tensor& f2,
@@ -224,6 +238,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
 }
 
 }  // namespace
+
+std::string last_kernel_isa() {
+  switch (last_isa.exchange(-1, std::memory_order_relaxed)) {
+    case static_cast<int>(Isa::kAvx512):
+      return "avx512";
+    case static_cast<int>(Isa::kAvx2):
+      return "avx2";
+    case static_cast<int>(Isa::kGeneric):
+      return "generic";
+    default:
+      return "none";
+  }
+}
 
 TORCH_LIBRARY_IMPL(flowdepth_ops, CPU, m) {
   m.impl("correlation_forward", &correlation_forward_cpu);
