@@ -65,10 +65,15 @@ def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zero
         (B, C, H, W), equal to ``grid_sample(x, grid, align_corners=True)`` with the grid
         built from ``flow``. A dimension of size 1 is padded by one pixel first so that
         the normalised grid stays finite; this does not change the sampled values. A NaN
-        sample point gives NaN in every channel and passes no gradient.
+        sample point gives NaN in every channel and passes no gradient. An image with no
+        pixels (H or W = 0) gives an empty result, as the other backends do.
     """
     if padding_mode not in PADDING_MODES:
         raise ValueError(f"padding_mode must be one of {PADDING_MODES}, got {padding_mode!r}")
+    if x.shape[-2] == 0 or x.shape[-1] == 0:
+        # grid_sample refuses empty spatial dimensions, and there is nothing to sample. The
+        # empty result stays in the graph of both inputs, so their (empty) gradients exist.
+        return x + flow[:, :1]
     gx, gy = _pixel_grid(flow)
     # grid_sample can crash on NaN grids (border mode backward): sample NaN points at the
     # origin and mark them NaN afterwards, so NaN propagates as a value with no gradient.

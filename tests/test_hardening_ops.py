@@ -111,16 +111,7 @@ def check_against_reference(op, oracle, tensors, args, dtype):
     ours_in = [t.detach().clone().requires_grad_(True) for t in tensors]
     ref_in = [t.detach().clone().requires_grad_(True) for t in tensors]
     ours = op(*ours_in, *args)
-    if any(t.numel() == 0 for t in tensors):
-        # grid_sample (inside the warp oracles) refuses empty inputs: check the shape only.
-        try:
-            expected = oracle(*ref_in, *args)
-        except RuntimeError:
-            b, _, h, w = tensors[0].shape
-            assert ours.numel() == 0 and (ours.shape[0], *ours.shape[2:]) == (b, h, w)
-            return
-    else:
-        expected = oracle(*ref_in, *args)
+    expected = oracle(*ref_in, *args)
     assert_close(ours, expected, dtype, f"{op.__name__} forward")
     if ours.numel() == 0:
         return

@@ -37,6 +37,9 @@ def grid_sample_warp(x, flow, padding_mode="zeros"):
         ((0, 3, 4, 5), "contiguous"),
         ((1, 3, 1, 6), "contiguous"),
         ((2, 2, 5, 1), "contiguous"),
+        ((1, 0, 4, 5), "contiguous"),
+        ((1, 3, 0, 5), "contiguous"),  # no pixels: an empty result, not an error
+        ((2, 2, 4, 0), "channels_last"),
     ],
 )
 def test_matches_reference(backend, shape, layout, padding_mode):
