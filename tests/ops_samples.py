@@ -75,12 +75,14 @@ def make(
     generator = torch.Generator().manual_seed(seed)
     if layout == "strided":
         base = torch.randn(*shape[:-1], 2 * shape[-1], generator=generator, dtype=dtype)
-        tensor = base[..., ::2] * scale
+        tensor = (base * scale)[..., ::2]  # scaled first: scaling the view would copy it
     else:
         tensor = torch.randn(*shape, generator=generator, dtype=dtype) * scale
         if layout == "channels_last":
             tensor = tensor.contiguous(memory_format=torch.channels_last)
     assert tensor.shape == torch.Size(shape)
+    if layout == "strided" and tensor.numel() > 1:
+        assert not tensor.is_contiguous()
     return tensor.requires_grad_(requires_grad)
 
 

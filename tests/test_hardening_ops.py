@@ -88,7 +88,7 @@ def make(shape, dtype, layout, generator, scale=1.0) -> torch.Tensor:
     if layout == "strided":  # every other column of a wider tensor
         b, c, h, w = shape
         wide = torch.randn(b, c, h, 2 * w, generator=generator, dtype=torch.float64) * scale
-        return wide[..., ::2].to(dtype)
+        return wide.to(dtype)[..., ::2]  # cast first: casting the view would copy it
     tensor = (torch.randn(shape, generator=generator, dtype=torch.float64) * scale).to(dtype)
     if layout == "channels_last":
         tensor = tensor.contiguous(memory_format=torch.channels_last)
