@@ -76,10 +76,14 @@ def test_layout_and_values_match_design():
     assert dilated.abs().sum() == 0  # dy = 1 is not a multiple of 2
 
 
-def test_output_is_contiguous_and_keeps_dtype(backend):
-    f = make((1, 3, 4, 5), dtype=torch.float64, layout="channels_last")
+@pytest.mark.parametrize("layout", ["channels_last", "strided"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_output_is_contiguous_and_keeps_dtype(backend, dtype, layout):
+    f = make((1, 3, 4, 5), dtype=dtype, layout=layout)
+    assert not f.is_contiguous()
     out = flowdepth_ops.correlation(f, f, 1)
-    assert out.dtype == torch.float64 and out.shape == (1, 9, 4, 5)
+    assert out.dtype == dtype and out.shape == (1, 9, 4, 5)
+    assert out.is_contiguous()  # the documented (B, D*D, H, W) layout, whatever the inputs'
 
 
 @pytest.mark.parametrize("dilation_patch", [1, 2])

@@ -117,9 +117,14 @@ def test_auto_dispatch_runs_bfloat16_correlation_on_cpp():
 
 def test_auto_dispatch_falls_back_to_reference_for_bfloat16_warp():
     x, flow = make((1, 4, 5, 6)).bfloat16(), make((1, 2, 5, 6), seed=1).bfloat16()
-    torch.testing.assert_close(
-        flowdepth_ops.backward_warp(x, flow), reference.backward_warp(x, flow)
-    )
+    assert _dispatch.select("backward_warp", x, flow) is reference.backward_warp
+    with torch.profiler.profile() as profile:
+        out = flowdepth_ops.backward_warp(x, flow)
+    names = {event.name for event in profile.events()}
+    assert "aten::grid_sampler_2d" in names  # the reference's kernel ran ...
+    assert not any(name.startswith("flowdepth_ops::") for name in names)  # ... and no C++ op
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out, reference.backward_warp(x, flow))
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only message")

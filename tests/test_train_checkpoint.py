@@ -126,7 +126,15 @@ def test_digest_sees_dtype_shape_and_values():
     assert base != content_digest({"a": torch.zeros(2, 2, dtype=torch.float64)})
     assert base != content_digest({"a": torch.tensor([[0.0, 0.0], [0.0, 1e-30]])})
     assert content_digest({"n": 1}) != content_digest({"n": 1.0})
-    assert content_digest(torch.tensor(3.0, dtype=torch.bfloat16))
+    # bfloat16 has no numpy dtype: its bytes must still be hashed, with its own dtype
+    bf16 = content_digest(torch.tensor(3.0, dtype=torch.bfloat16))
+    assert len(bf16) == 64 and int(bf16, 16) >= 0  # a sha256 hex digest
+    assert bf16 == content_digest(torch.tensor(3.0, dtype=torch.bfloat16))
+    assert bf16 != content_digest(torch.tensor(3.0, dtype=torch.float16))
+    zeros = torch.zeros(3, dtype=torch.bfloat16)  # the same bytes as float16 zeros
+    assert content_digest(zeros) != content_digest(zeros.to(torch.float16))
+    assert bf16 != content_digest(torch.tensor(3.0))
+    assert bf16 != content_digest(torch.tensor(3.015625, dtype=torch.bfloat16))  # next value up
 
 
 def test_rng_state_round_trip_through_a_checkpoint(tmp_path):

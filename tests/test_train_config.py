@@ -47,15 +47,22 @@ def test_overrides_reach_nested_fields_and_list_items():
             "variant=II",
             "data.height=64",
             "data.frame_offsets=[0, 1]",
-            "optimizer.grad_clip_norm=null",
-            "resume=null",
+            "optimizer.grad_clip_norm=2.5",
+            "resume=runs/old",
             "loss.automask=false",
         ],
     )
     assert config.stages[0].epochs == 1 and config.stages[2].max_steps == 7
     assert config.batch_size == 2 and config.variant == "II"
     assert config.data.height == 64 and config.data.frame_offsets == (0, 1)
+    assert config.optimizer.grad_clip_norm == 2.5 and config.resume == "runs/old"
     assert config.loss.automask is False
+    # null clears a nested and a top-level value (both default to None: set them first)
+    cleared = from_dict(
+        apply_overrides(config.to_dict(), ["optimizer.grad_clip_norm=null", "resume=null"])
+    )
+    assert cleared.optimizer.grad_clip_norm is None and cleared.resume is None
+    assert cleared.batch_size == 2 and cleared.stages[2].max_steps == 7  # the rest is kept
 
 
 def test_file_values_then_overrides(tmp_path):
