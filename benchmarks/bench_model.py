@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import os
 import statistics
 import subprocess
@@ -214,11 +215,15 @@ model = FlowDepthNet(ModelConfig.variant(variant)).eval()
 if mode == "fast":
     model = model.to(memory_format=torch.channels_last)
 images = [torch.rand(1, 3, height, width) for _ in range(2)]
+parameters = sum(p.numel() * p.element_size() for p in model.parameters()) / 2**20
 before = status_mib("VmRSS")
 with torch.inference_mode():
     model.predict(*images, fast=mode == "fast")
-print(before, status_mib("VmHWM"))
+print(before, status_mib("VmHWM"), parameters)
 """
+# Far above the 627 MiB measured at 320x1024 (benchmarks/README.md): a leak or a runaway
+# allocation fails the run instead of being recorded as a number.
+PEAK_RSS_CEILING_MIB = 4096
 
 
 @pytest.mark.parametrize("mode", ["plain", "fast"])
@@ -236,8 +241,10 @@ def test_peak_rss(benchmark, request, variant, size, mode):
         done = subprocess.run(command, capture_output=True, text=True, check=True, timeout=600)
         return [float(v) for v in done.stdout.split()]
 
-    before, peak = benchmark.pedantic(measure, rounds=1, iterations=1)
-    assert peak >= before > 0
+    before, peak, parameters = benchmark.pedantic(measure, rounds=1, iterations=1)
+    # The model's weights are resident before predict (the fields are read in the right
+    # units), and predict touches memory of its own, within a plausible ceiling.
+    assert 0 < parameters < before < peak < PEAK_RSS_CEILING_MIB, (parameters, before, peak)
     benchmark.extra_info.update(
         {
             "variant": variant,
@@ -248,6 +255,11 @@ def test_peak_rss(benchmark, request, variant, size, mode):
         }
     )
     print(f"\nvariant {variant} {height}x{width} {mode}: peak RSS {peak:.0f} MiB")
+
+
+# Sum of the mean |output| of 8 sigmoid disparity maps (at most 1 each) and the flows of an
+# untrained network (a few pixels): far below this unless the step diverged.
+LOSS_CEILING = 1000.0
 
 
 @pytest.mark.parametrize("threads", THREAD_COUNTS)
@@ -279,11 +291,17 @@ def test_training_step(benchmark, request, variant, threads):
         return loss.item()
 
     with cpu_settings(threads):
-        step()  # warm-up
+        first_loss = step()  # warm-up
+        weights = [p.detach().clone() for p in parameters]
         start = time.perf_counter()
         loss = benchmark.pedantic(step, rounds=2, iterations=1)
         seconds = (time.perf_counter() - start) / 2
-    assert loss == loss  # finite, not NaN
+    # A real step: a finite, positive loss of the size of the network's outputs (disparities
+    # in (0, 1), small flows at initialisation), and Adam moved the weights.
+    assert math.isfinite(loss) and 0 < loss < LOSS_CEILING, (first_loss, loss)
+    assert math.isfinite(first_loss) and 0 < first_loss < LOSS_CEILING, first_loss
+    assert any(not torch.equal(w, p.detach()) for w, p in zip(weights, parameters, strict=True))
+    assert math.isfinite(seconds) and seconds > 0
     benchmark.extra_info.update(
         {
             "variant": variant,

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from flowdepth.data import flow_io
 from flowdepth.evaluate import FlowMetrics, interpolate_background, resize_flow
 
 
@@ -174,8 +175,13 @@ def test_sparse_estimate_is_interpolated_before_scoring():
     assert metrics.compute()["epe"] == pytest.approx(1.0)
 
 
+# The KITTI devkit sample (flow_est.png against flow_gt.png): every estimate pixel is valid.
+DEVKIT_SAMPLE_EPE = 12.2007
+DEVKIT_SAMPLE_FL_ALL = 20.6879  # percent
+DEVKIT_SAMPLE_PIXELS = 111_326
+
+
 def test_kitti_devkit_sample(shared_data):
-    flow_io = pytest.importorskip("flowdepth.data.flow_io")
     folder = shared_data / "kitti_devkit_sample"
     gt, gt_valid = flow_io.read_kitti_flow(folder / "flow_gt.png")
     est, est_valid = flow_io.read_kitti_flow(folder / "flow_est.png")
@@ -186,9 +192,11 @@ def test_kitti_devkit_sample(shared_data):
     print(
         f"\nKITTI devkit sample: EPE {result['epe']:.4f} px, Fl-all {result['fl_all']:.4f} %, {result['num_pixels']} px"
     )
-    assert 0.1 < result["epe"] < 20.0
-    assert 0.0 < result["fl_all"] < 100.0
-    assert result["num_pixels"] == gt_valid.sum() > 10_000
+    # The values of the devkit's own evaluation (EPE, and outliers > 3 px and > 5 % of |gt|),
+    # recomputed from the PNG bytes with a decoder written apart from flowdepth's.
+    assert result["epe"] == pytest.approx(DEVKIT_SAMPLE_EPE, abs=0.01)
+    assert result["fl_all"] == pytest.approx(DEVKIT_SAMPLE_FL_ALL, abs=0.01)
+    assert result["num_pixels"] == gt_valid.sum() == DEVKIT_SAMPLE_PIXELS
     # perturbing the estimate by more than the thresholds everywhere must make every pixel an outlier
     worse = FlowMetrics()
     worse.update(est + 1000.0, gt, gt_valid)
@@ -196,7 +204,6 @@ def test_kitti_devkit_sample(shared_data):
 
 
 def test_flo_ground_truth_against_itself(shared_data):
-    flow_io = pytest.importorskip("flowdepth.data.flow_io")
     gt = flow_io.read_flo(shared_data / "middlebury_rubberwhale" / "flow10.flo")
     valid = flow_io.flo_valid_mask(gt)
     assert 0 < valid.sum() < valid.size  # RubberWhale has unknown pixels

@@ -7,10 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
+from flowdepth.data import flow_io
 from flowdepth.evaluate import FlowMetrics
 from flowdepth.evaluate.flow_files import evaluate_flow_files, evaluate_kitti_flow_folder
-
-flow_io = pytest.importorskip("flowdepth.data.flow_io")
 
 
 def _kitti_tree(tmp_path, rng, count=2, shape=(12, 20)):
@@ -66,7 +65,10 @@ def test_devkit_sample_through_the_folder_evaluator(shared_data, tmp_path):
     result = evaluate_kitti_flow_folder(tmp_path / "pred", tmp_path / "training")
     direct = evaluate_flow_files([(sample / "flow_est.png", sample / "flow_gt.png")]).compute()
     assert result == direct
-    assert 0.1 < result["epe"] < 20 and 0 < result["fl_all"] < 100 and result["epe_noc"] is None
+    # the devkit's values for this sample (see test_evaluate_flow.test_kitti_devkit_sample)
+    assert result["epe"] == pytest.approx(12.2007, abs=0.01)
+    assert result["fl_all"] == pytest.approx(20.6879, abs=0.01)
+    assert result["num_pixels"] == 111_326 and result["epe_noc"] is None
 
 
 def test_flo_pairs(shared_data):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from flowdepth.data import png
 from flowdepth.viz import (
     bubble_chart,
     error_map,
@@ -121,7 +122,6 @@ def test_prediction_panel_has_all_tiles():
 
 
 def test_save_png_round_trip(tmp_path):
-    png = pytest.importorskip("flowdepth.data.png")
     array = np.random.default_rng(0).integers(0, 255, size=(7, 9, 3), dtype=np.uint8)
     path = save_png(tmp_path / "nested" / "panel.png", array)
     assert path.is_file()
