@@ -18,6 +18,7 @@ from flowdepth.data.flow_io import read_flo, read_kitti_depth, read_kitti_flow, 
 from flowdepth.data.kitti import KittiFlowDataset, KittiRawDataset
 from flowdepth.data.png import read_image, read_png, write_png
 from flowdepth.data.synthetic import SyntheticConfig, generate_dataset
+from flowdepth.data.velodyne import load_velodyne_points
 
 
 def expect_error_naming(path: Path, call, *words: str) -> DataFormatError:
@@ -79,6 +80,31 @@ def test_8_bit_png_where_kitti_needs_16_bit_names_the_file(tmp_path):
     write_png(path, np.zeros((4, 5, 3), np.uint8))
     expect_error_naming(path, lambda: read_kitti_flow(path), "16")
     expect_error_naming(path, lambda: read_kitti_depth(path), "16")
+
+
+def velodyne_bytes(points) -> bytes:
+    """A KITTI velodyne scan: float32 (x, y, z, reflectance) per point, little-endian."""
+    return b"".join(struct.pack("<4f", *point) for point in points)
+
+
+SCAN = [(10.0, 0.5, -1.0, 0.25), (4.0, -0.8, 0.4, 0.5), (-3.0, 2.0, 0.0, 1.0)]
+
+
+def test_velodyne_scan_reads_points_and_names_a_truncated_file(tmp_path):
+    good = tmp_path / "0000000000.bin"
+    good.write_bytes(velodyne_bytes(SCAN))
+    points = load_velodyne_points(good)
+    assert points.dtype == np.float32 and points.shape == (3, 4)
+    np.testing.assert_array_equal(points[:, :3], np.array(SCAN, np.float32)[:, :3])
+    assert (points[:, 3] == 1).all()  # homogeneous coordinate, not the reflectance
+    data = good.read_bytes()
+    for cut in range(1, 16):  # every cut that leaves a partial point, not only partial floats
+        path = tmp_path / f"cut{cut}.bin"
+        path.write_bytes(data[:-cut])
+        expect_error_naming(path, lambda p=path: load_velodyne_points(p))
+    empty = tmp_path / "empty.bin"
+    empty.write_bytes(b"")
+    assert load_velodyne_points(empty).shape == (0, 4)  # a scan with no points is valid
 
 
 def test_flo_with_wrong_magic_or_size_names_the_file(tmp_path):
@@ -156,9 +182,12 @@ def test_check_data_reports_every_bad_file_at_once(dataset, tmp_path, capsys):
     write_png(flow_png, np.zeros((32, 64, 3), np.uint8))  # 8-bit where 16-bit is needed
     pair_image = sorted((tree / "flow" / "training" / "image_2").glob("*_11.png"))[0]
     pair_image.unlink()
-    velodyne = sorted((tree / "raw").rglob("velodyne_points/data/*.bin"))
-    if velodyne:
-        velodyne[0].write_bytes(velodyne[0].read_bytes()[:-3])
+    # The generator writes no velodyne data: add a good and a truncated scan to the drive.
+    scans = raw_images[0].parents[2] / "velodyne_points" / "data"
+    scans.mkdir(parents=True)
+    good_scan, cut_scan = scans / "0000000000.bin", scans / "0000000001.bin"
+    good_scan.write_bytes(velodyne_bytes(SCAN))
+    cut_scan.write_bytes(velodyne_bytes(SCAN)[:-13])  # a whole number of floats, not of points
     bad_flo = tmp_path / "tree" / "extra.flo"
     bad_flo.write_bytes(b"PIEH" + b"\0" * 20)
     split = tree / "raw" / "splits" / "eigen" / "test_files.txt"
@@ -167,10 +196,9 @@ def test_check_data_reports_every_bad_file_at_once(dataset, tmp_path, capsys):
     problems = check_dataset(tree)
     paths = {p.path for p in problems}
     assert all(isinstance(p, Problem) for p in problems)
-    expected = {truncated, removed, flow_png, pair_image, bad_flo, split}
-    if velodyne:
-        expected.add(velodyne[0])
+    expected = {truncated, removed, flow_png, pair_image, bad_flo, split, cut_scan}
     assert expected <= paths, f"missing {expected - paths} in {[str(p) for p in problems]}"
+    assert good_scan not in paths
     # the removed frame is reported as named by a split line, not only as absent
     assert any(p.path == removed and "split" in p.message for p in problems)
 

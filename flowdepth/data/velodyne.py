@@ -13,10 +13,17 @@ from .errors import DataFormatError, require_file
 def load_velodyne_points(path: str | Path) -> np.ndarray:
     """(N, 4) float32 points (x, y, z, 1) from a KITTI velodyne ``.bin`` (x, y, z, reflectance)."""
     path = require_file(path)
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise DataFormatError(path, f"velodyne file holds {raw.size} floats, not a multiple of 4")
-    points = raw.reshape(-1, 4).copy()
+    # Checked on the byte count: np.fromfile drops a trailing partial float, so a float count
+    # would miss a scan cut 13 to 15 bytes short (it reads as one point fewer).
+    size = path.stat().st_size
+    if size % 16:
+        raise DataFormatError(
+            path,
+            f"truncated velodyne scan: {size} bytes is not a multiple of 4 float32 values "
+            "(16 bytes per point: x, y, z, reflectance)",
+        )
+    raw = np.fromfile(path, dtype="<f4")
+    points = raw.reshape(-1, 4).astype(np.float32)
     points[:, 3] = 1.0
     return points
 
