@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -151,13 +152,15 @@ def _tree(folder):
 
 
 def test_same_seed_gives_byte_identical_files(tmp_path):
-    config = SyntheticConfig(height=24, width=64, num_sequences=2, frames_per_sequence=4, seed=11)
+    config = SyntheticConfig(
+        height=24, width=64, num_sequences=3, frames_per_sequence=4, num_test_sequences=2, seed=11
+    )
     generate_dataset(tmp_path / "a", config)
     generate_dataset(tmp_path / "b", config, workers=2)
     first, second = _tree(tmp_path / "a"), _tree(tmp_path / "b")
     assert first.keys() == second.keys() and len(first) > 20
     assert all(first[name] == second[name] for name in first)
-    other = SyntheticConfig(height=24, width=64, num_sequences=2, frames_per_sequence=4, seed=12)
+    other = dataclasses.replace(config, seed=12)
     generate_dataset(tmp_path / "c", other)
     image = Path("raw/2000_01_01/2000_01_01_drive_0001_sync/image_02/data/0000000000.png")
     assert _tree(tmp_path / "c")[image] != first[image]
@@ -168,7 +171,7 @@ def test_same_seed_gives_byte_identical_files(tmp_path):
     [
         dict(height=4),
         dict(frames_per_sequence=2),
-        dict(num_test_sequences=5),
+        dict(num_sequences=4, num_test_sequences=5),
         dict(min_speed=2.0, max_speed=1.0),
         dict(sky_depth=300.0),
         dict(date="2000-01-01"),

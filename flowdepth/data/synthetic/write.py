@@ -161,7 +161,12 @@ def generate_dataset(
     write_split(splits / "eigen" / "test_files.txt", test_lines)
     gt = np.empty(len(test_lines), dtype=object)
     for position, depth in enumerate(d for index in sorted(tests) for d in depths[index]):
-        gt[position] = depth
+        # rebuilt on numpy's own float32 dtype: arrays unpickled from worker processes carry
+        # dtype objects of their own, which pickle would write out again and again, so the
+        # npz bytes would depend on ``workers``
+        gt[position] = np.frombuffer(depth.astype(np.float32).tobytes(), np.float32).reshape(
+            depth.shape
+        )
     _save_npz_deterministic(splits / "eigen" / "gt_depths.npz", gt)
 
     flow_root = out / "flow"
