@@ -3,6 +3,8 @@ backend agreement, checkpoints."""
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -156,11 +158,23 @@ def test_d2f_feeds_flow(models, variant):
         assert change > 1e-4
 
 
+def with_trained_f2d(model: FlowDepthNet) -> FlowDepthNet:
+    """A copy whose F2D blocks weigh their correlation channel (an untrained block is the
+    identity: its C_0 weights start at zero)."""
+    model = copy.deepcopy(model)
+    generator = torch.Generator().manual_seed(11)
+    with torch.no_grad():
+        for block in model.f2d or []:
+            weight = block.conv.weight[:, -1:]
+            weight.copy_(torch.randn(weight.shape, generator=generator))
+    return model
+
+
 @pytest.mark.parametrize("variant", VARIANTS[1:])
 def test_f2d_feeds_depth(models, variant):
     """Perturbing the flow that feeds F2D (the teacher's with EMA) moves the disparity in
     III, IV, VI, not in II, V; with EMA the student's flow never reaches the depth branch."""
-    model = models[variant].train()
+    model = with_trained_f2d(models[variant]).train()
     images = image_pair(1, 64, 64)
     reference = _run(model, images)
     feeder = flow_estimators(f2d_feeding_branch(model))
@@ -212,20 +226,25 @@ def test_eval_runs_the_teacher_only(variant):
     assert _max_change(reference.flow, _run(model, images).flow) > 1e-4
 
 
-def test_update_teacher_blends_student_into_teacher():
-    model = build("VI")
+@pytest.mark.parametrize(
+    ("window", "keep"),
+    [(1.0, 0.75), (0.1, 1 - 1 / 1.3)],  # min(1 - 1/(1 + window * 3), 0.999)
+)
+def test_update_teacher_blends_student_into_teacher(window, keep):
+    torch.manual_seed(0)
+    model = FlowDepthNet(ModelConfig.variant("VI", ema_window=window))
     teacher_before = [p.clone() for p in model.teacher.teacher.parameters()]
     with torch.no_grad():
         for parameter in model.flow_branch.parameters():
             parameter.add_(1.0)
-    model.update_teacher(step=3)  # coefficient min(1 - 1/4, 0.999) = 0.75
+    model.update_teacher(step=3)
     for old, student, new in zip(
         teacher_before,
         model.flow_branch.parameters(),
         model.teacher.teacher.parameters(),
         strict=True,
     ):
-        torch.testing.assert_close(new, 0.75 * old + 0.25 * student)
+        torch.testing.assert_close(new, keep * old + (1 - keep) * student)
     build("II").update_teacher(step=5)  # no EMA: a no-op, not an error
 
 

@@ -165,10 +165,10 @@ def test_rotation_matches_rodrigues_and_inverse():
     torch.testing.assert_close(torch.linalg.det(rotation), torch.ones(4))
 
 
-@pytest.mark.parametrize("decay", [0.5, 0.999])
-def test_ema_teacher_equals_closed_form(decay):
+@pytest.mark.parametrize(("decay", "window"), [(0.5, 1.0), (0.999, 1.0), (0.999, 0.1)])
+def test_ema_teacher_equals_closed_form(decay, window):
     student = torch.nn.Linear(3, 2)
-    ema = EMATeacher(student, decay)
+    ema = EMATeacher(student, decay, window)
     generator = torch.Generator().manual_seed(0)
     history = []
     for step in range(6):
@@ -176,18 +176,31 @@ def test_ema_teacher_equals_closed_form(decay):
             student.weight.copy_(torch.randn(2, 3, generator=generator))
         history.append(student.weight.detach().clone())
         ema.update(student, step)
-    # teacher_k = sum_s (1 - a_s) prod_{r > s} a_r p_s with a_s = min(1 - 1/(s + 1), decay)
-    coefficients = [min(1 - 1 / (s + 1), decay) for s in range(6)]
+    # teacher_k = sum_s (1 - a_s) prod_{r > s} a_r p_s, a_s = min(1 - 1/(1 + window s), decay)
+    coefficients = [min(1 - 1 / (1 + window * s), decay) for s in range(6)]
     expected = torch.zeros(2, 3)
     for s, value in enumerate(history):
         expected += (1 - coefficients[s]) * math.prod(coefficients[s + 1 :]) * value
     torch.testing.assert_close(ema.teacher.weight, expected)
-    if decay == 0.999:  # while 1 - 1/(s + 1) < decay the teacher is the plain running mean
+    if decay == 0.999 and window == 1.0:
+        # the mean-teacher ramp: while 1 - 1/(s + 1) < decay the teacher is the running mean
         torch.testing.assert_close(ema.teacher.weight, torch.stack(history).mean(0))
     assert not ema.teacher.weight.requires_grad
-    assert ema_coefficient(0, decay) == 0.0
+    assert ema_coefficient(0, decay, window) == 0.0
     with pytest.raises(ValueError):
         EMATeacher(student, 1.0)
+    with pytest.raises(ValueError, match="window"):
+        EMATeacher(student, decay, window=0.0)
+
+
+def test_ema_window_sets_how_much_history_the_teacher_averages():
+    """After n steps a window-w teacher weighs the latest student by about 1 / (1 + w n): the
+    default 0.1 follows a short run's recent students, the mean-teacher ramp (1.0) weighs
+    the whole history alike."""
+    for step in (10, 100, 1000):
+        assert 1 - ema_coefficient(step, 0.9999, 1.0) == pytest.approx(1 / (1 + step))
+        assert 1 - ema_coefficient(step, 0.9999, 0.1) == pytest.approx(1 / (1 + 0.1 * step))
+    assert ema_coefficient(10**6, 0.999, 0.1) == 0.999  # the decay caps it
 
 
 def test_config_variants_and_validation():

@@ -160,17 +160,21 @@ class MonodepthPWCBaseline(nn.Module):
         with_disp_t1: bool = True,
         fast: bool = False,
         pyramid: list[torch.Tensor] | None = None,
+        flow: bool = True,
     ) -> FlowDepthOutput:
-        """``fast``/``pyramid``: see :meth:`PWCNet.forward` (``stacked``/``pyramid``)."""
+        """``fast``/``pyramid``: see :meth:`PWCNet.forward` (``stacked``/``pyramid``).
+        ``flow=False`` runs the depth network only (``flow == []``)."""
         batch = image_t.shape[0]
         frames = torch.cat([image_t, image_t1]) if with_disp_t1 else image_t
         disps = self.depth_decoder(self.depth_encoder(frames))
-        flow, flow_backward = self.pwc(
-            image_t, image_t1, bidirectional=backward, stacked=fast, pyramid=pyramid
-        )
+        forward_flow, flow_backward = [], None
+        if flow:
+            forward_flow, flow_backward = self.pwc(
+                image_t, image_t1, bidirectional=backward, stacked=fast, pyramid=pyramid
+            )
         return FlowDepthOutput(
             disp_t=[d[:batch] for d in disps],
             disp_t1=[d[batch:] for d in disps] if with_disp_t1 else [],
-            flow=flow,
+            flow=forward_flow,
             flow_backward=flow_backward,
         )

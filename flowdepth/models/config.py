@@ -27,12 +27,18 @@ class ModelConfig:
         ema: mean-teacher copy of the flow branch; it feeds F2D and runs at inference.
         dual_head: K-head masks and Ψ = M ⊗ Φ in the cost volume.
         ema_decay: upper bound of the EMA coefficient.
+        ema_window: the teacher averages this fraction of the steps so far (see ``ema.py``).
         pretrained_encoder_path: local torchvision ResNet-18 state dict, or ``None`` (random).
         fused_channels: D2F output channels at 1/32, 1/16, 1/8, 1/4 (open in the paper;
             chosen to bring the parameter counts close to Table I).
         mask_hidden_channels: first conv width of each mask net (open in the paper).
         heads: K of the dual-head mechanism.
         max_displacement: cost-volume range.
+        min_depth, max_depth: the depth range the sigmoid disparity maps to (monodepth2's
+            ``disp_to_depth``); losses and evaluation read them from here.
+        d2f_input_norm: D2F divides the encoder and depth features by their per-sample RMS
+            before the 1x1 fusion (a documented deviation: without it the depth features,
+            which grow as stage 1 trains the decoder, blow up the untrained flow branch).
     """
 
     shared_encoder: bool = True
@@ -41,11 +47,15 @@ class ModelConfig:
     ema: bool = True
     dual_head: bool = True
     ema_decay: float = 0.999
+    ema_window: float = 0.1
     pretrained_encoder_path: str | None = None
     fused_channels: tuple[int, ...] = (32, 24, 16, 16)
     mask_hidden_channels: int = 16
     heads: int = 2
     max_displacement: int = 4
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    d2f_input_norm: bool = True
 
     @classmethod
     def variant(cls, name: str, **overrides) -> ModelConfig:
@@ -68,6 +78,10 @@ class ModelConfig:
             )
         if len(self.fused_channels) != 4 or min(self.fused_channels) < 1:
             raise ValueError(f"fused_channels needs 4 positive values, got {self.fused_channels}")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError(
+                f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
         if self.heads < 1 or self.mask_hidden_channels < 1 or self.max_displacement < 0:
             raise ValueError("heads, mask_hidden_channels must be >= 1, max_displacement >= 0")
 

@@ -28,8 +28,20 @@ from .layers import LEAKY_SLOPE, kaiming_init
 NORMALISE_EPS = 1e-6
 
 
+def rms_normalise(x: torch.Tensor) -> torch.Tensor:
+    """Divide each sample of ``x (N, C, h, w)`` by its root mean square over (C, h, w)."""
+    return x * torch.rsqrt(x.square().mean(dim=(1, 2, 3), keepdim=True) + NORMALISE_EPS)
+
+
 class D2FFusion(nn.Module):
     """1x1 fusion of encoder and depth features (D2F); without depth it is a 1x1 projection.
+
+    With ``normalise_inputs`` each input is divided by its per-sample RMS before the
+    concatenation (:func:`rms_normalise`; a deviation from the paper, which is silent on
+    scales). The depth decoder's features grow as stage 1 trains it (RMS 1.4 at
+    initialisation, 13 at 1/4 after 10 steps), while the 1x1 convolution and the flow branch
+    behind it are initialised for unit-scale inputs: unnormalised, an untrained flow branch
+    starts stage 2 predicting flows of ~90 px.
 
     Forward:
         encoder_feature: (N, C_en, h, w); depth_feature: (N, C_depth, h, w) or ``None``
@@ -39,20 +51,30 @@ class D2FFusion(nn.Module):
         Φ: (N, out_channels, h, w).
     """
 
-    def __init__(self, encoder_channels: int, depth_channels: int, out_channels: int):
+    def __init__(
+        self,
+        encoder_channels: int,
+        depth_channels: int,
+        out_channels: int,
+        normalise_inputs: bool = True,
+    ):
         super().__init__()
         self.uses_depth = depth_channels > 0
+        self.normalise_inputs = normalise_inputs
         self.conv = nn.Conv2d(encoder_channels + depth_channels, out_channels, 1)
         kaiming_init(self, "linear")
 
     def forward(
         self, encoder_feature: torch.Tensor, depth_feature: torch.Tensor | None
     ) -> torch.Tensor:
+        inputs = [encoder_feature]
         if self.uses_depth:
             if depth_feature is None:
                 raise ValueError("D2FFusion built with depth channels needs depth_feature")
-            encoder_feature = torch.cat([encoder_feature, depth_feature], dim=1)
-        return self.conv(encoder_feature)
+            inputs.append(depth_feature)
+        if self.normalise_inputs:
+            inputs = [rms_normalise(x) for x in inputs]
+        return self.conv(torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0])
 
 
 class DualHeadMaskNet(nn.Module):
@@ -127,9 +149,10 @@ def min_max_normalise(x: torch.Tensor) -> torch.Tensor:
 class F2DBlock(nn.Module):
     """Flow-to-depth refinement of one level.
 
-    The 3x3 conv starts as the identity on the depth channels (``dirac``) plus a
-    Kaiming-initialised column for ``C_0``: adding F2D in training stage 3 then starts from
-    the depth decoder that stages 1-2 trained instead of scrambling its features.
+    The 3x3 conv starts as the exact identity on the depth features: ``dirac`` on the depth
+    channels and zero weights on ``C_0``. Adding F2D in training stage 3 then starts from the
+    depth decoder that stages 1-2 trained, and an untrained block changes nothing; the
+    ``C_0`` weights still receive gradients, so training moves them off zero.
 
     Forward:
         depth_feature: (N, C_d, h, w) Φ_depth of the first frames.
@@ -143,9 +166,10 @@ class F2DBlock(nn.Module):
     def __init__(self, depth_channels: int):
         super().__init__()
         self.conv = nn.Conv2d(depth_channels + 1, depth_channels, 3, 1, 1)
-        kaiming_init(self, "linear")
         with torch.no_grad():
+            self.conv.weight.zero_()
             nn.init.dirac_(self.conv.weight[:, :depth_channels])
+            self.conv.bias.zero_()
 
     def forward(
         self,

@@ -51,6 +51,7 @@ class FlowBranch(nn.Module):
         heads: K, masks per level.
         mask_hidden_channels: width of the first 3x3 conv of each mask net.
         max_displacement: cost-volume range d (D = 2d + 1).
+        normalise_fusion_inputs: D2F divides its inputs by their RMS (:class:`D2FFusion`).
     """
 
     num_levels = 4
@@ -63,6 +64,7 @@ class FlowBranch(nn.Module):
         heads: int = 2,
         mask_hidden_channels: int = 16,
         max_displacement: int = 4,
+        normalise_fusion_inputs: bool = True,
     ):
         super().__init__()
         if len(fused_channels) != self.num_levels:
@@ -70,7 +72,7 @@ class FlowBranch(nn.Module):
         self.max_displacement = max_displacement
         cost_channels = (2 * max_displacement + 1) ** 2
         self.fusion = nn.ModuleList(
-            D2FFusion(e, d if use_depth else 0, c)
+            D2FFusion(e, d if use_depth else 0, c, normalise_fusion_inputs)
             for e, d, c in zip(ENCODER_CHANNELS, DEPTH_CHANNELS, fused_channels, strict=True)
         )
         self.mask_nets = None

@@ -60,6 +60,7 @@ class FlowDepthNet(nn.Module):
         cfg = self.config
         self.f2d: nn.ModuleList | None = None
         self.teacher: EMATeacher | None = None
+        self.f2d_active = True
         if not cfg.shared_encoder:
             self.baseline = MonodepthPWCBaseline(cfg.max_displacement)
             if cfg.pretrained_encoder_path is not None:
@@ -76,18 +77,37 @@ class FlowDepthNet(nn.Module):
             heads=cfg.heads,
             mask_hidden_channels=cfg.mask_hidden_channels,
             max_displacement=cfg.max_displacement,
+            normalise_fusion_inputs=cfg.d2f_input_norm,
         )
         self.f2d = nn.ModuleList(F2DBlock(c) for c in DEPTH_CHANNELS) if cfg.f2d else None
-        self.teacher = EMATeacher(self.flow_branch, cfg.ema_decay) if cfg.ema else None
+        self.teacher = (
+            EMATeacher(self.flow_branch, cfg.ema_decay, cfg.ema_window) if cfg.ema else None
+        )
 
     # ----------------------------------------------------------------- public API
     def forward(
-        self, image_t: torch.Tensor, image_t1: torch.Tensor, backward: bool = False
+        self,
+        image_t: torch.Tensor,
+        image_t1: torch.Tensor,
+        backward: bool = False,
+        flow: bool = True,
     ) -> FlowDepthOutput:
         check_image_pair(image_t, image_t1)
         if not self.config.shared_encoder:
-            return self.baseline(image_t, image_t1, backward=backward)
-        return self._run(image_t, image_t1, backward=backward, with_disp_t1=True)
+            return self.baseline(image_t, image_t1, backward=backward and flow, flow=flow)
+        return self._run(
+            image_t, image_t1, backward=backward and flow, with_disp_t1=True, flow=flow
+        )
+
+    def enable_f2d(self, enabled: bool) -> None:
+        """Switch the F2D refinement on or off (no-op without F2D).
+
+        The trainer switches it on for the stage that trains F2D (the paper adds F2D in
+        stage 3) and off before: a stage without F2D then runs no EMA teacher (it only feeds
+        F2D), and the depth stage runs no flow branch at all. Off and on agree for an
+        untrained :class:`F2DBlock`, which starts as the identity.
+        """
+        self.f2d_active = enabled
 
     def predict(
         self, image_t: torch.Tensor, image_t1: torch.Tensor, fast: bool = True
@@ -198,14 +218,19 @@ class FlowDepthNet(nn.Module):
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     # ----------------------------------------------------------------- internals
-    def _branches(self) -> tuple[FlowBranch, FlowBranch, list[FlowBranch]]:
-        """(branch whose flow is returned, branch feeding F2D, branches to run)."""
-        if self.teacher is None:
-            return self.flow_branch, self.flow_branch, [self.flow_branch]
-        teacher = self.teacher.teacher
-        if not self.training:
-            return teacher, teacher, [teacher]
-        return self.flow_branch, teacher, [self.flow_branch, teacher]
+    def _branches(self, flow: bool) -> tuple[FlowBranch, FlowBranch | None, list[FlowBranch]]:
+        """(branch whose flow is returned, branch feeding F2D or None, branches to run)."""
+        output_branch = f2d_branch = self.flow_branch
+        if self.teacher is not None:
+            f2d_branch = self.teacher.teacher
+            if not self.training:
+                output_branch = f2d_branch
+        if self.f2d is None or not self.f2d_active:
+            f2d_branch = None
+        running = [output_branch] if flow else []
+        if f2d_branch is not None and f2d_branch not in running:
+            running.append(f2d_branch)
+        return output_branch, f2d_branch, running
 
     def _run(
         self,
@@ -215,13 +240,14 @@ class FlowDepthNet(nn.Module):
         with_disp_t1: bool,
         fast: bool = False,
         features: list[torch.Tensor] | None = None,
+        flow: bool = True,
     ) -> FlowDepthOutput:
         """``features``: precomputed ``self.encoder(torch.cat([image_t, image_t1]))``."""
         batch = image_t.shape[0]
         pairing = FramePairing(batch, bidirectional=backward)
         if features is None:
             features = self.encoder(torch.cat([image_t, image_t1]))
-        output_branch, f2d_branch, running = self._branches()
+        output_branch, f2d_branch, running = self._branches(flow)
         states = {id(branch): BranchState() for branch in running}
 
         x = features[-1]
@@ -240,7 +266,7 @@ class FlowDepthNet(nn.Module):
                         states[id(branch)],
                         stacked=fast,
                     )
-            if self.f2d is not None:
+            if f2d_branch is not None:
                 fed = results[id(f2d_branch)]  # pair rows [0, B) are t -> t+1 in both pairings
                 refined_t = self.f2d[flow_level](
                     depth_feature[:batch], fed.first[:batch], fed.second[:batch], fed.flow[:batch]
@@ -257,10 +283,13 @@ class FlowDepthNet(nn.Module):
         )
         disps.insert(0, disp)
 
-        state = states[id(output_branch)]
-        flows = state.flows[::-1]
-        flows.insert(0, upsample_flow(flows[0], 4))
-        masks = state.mask_pyramid[::-1] if self.config.dual_head else None
+        flows: list[torch.Tensor] = []
+        masks = None
+        if flow:
+            state = states[id(output_branch)]
+            flows = state.flows[::-1]
+            flows.insert(0, upsample_flow(flows[0], 4))
+            masks = state.mask_pyramid[::-1] if self.config.dual_head else None
         return FlowDepthOutput(
             disp_t=[d[:batch] for d in disps],
             disp_t1=[d[batch:] for d in disps] if with_disp_t1 else [],
