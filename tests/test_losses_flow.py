@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from flowdepth.losses import epe, occlusion_mask, supervised_flow_loss, unsupervised_flow_loss
-from flowdepth.losses.flow import PWC_LEVEL_WEIGHTS
+from flowdepth.losses.flow import PWC_LEVEL_WEIGHTS, resize_flow_pixels
 
 HEIGHT, WIDTH = 16, 32
 
@@ -295,3 +295,33 @@ def test_ground_truth_flow_explains_real_flyingchairs_frames_best(shared_data, p
     assert at_gt < halfway < zero
     assert at_gt < 0.7 * zero
     assert supervised_flow_loss([gt], gt)[0].item() == 0
+
+
+def test_resize_flow_pixels_keeps_a_constant_flow_in_pixels_of_the_new_size():
+    flow = constant_flow(2.0, -1.0, 8, 16)
+    resized = resize_flow_pixels(flow, (16, 64))
+    assert resized.shape == (1, 2, 16, 64)
+    torch.testing.assert_close(resized[:, 0], torch.full((1, 16, 64), 8.0, dtype=flow.dtype))
+    torch.testing.assert_close(resized[:, 1], torch.full((1, 16, 64), -2.0, dtype=flow.dtype))
+    assert resize_flow_pixels(flow, (8, 16)) is flow
+
+
+def test_photometric_upsampling_scores_coarse_levels_at_a_finer_size():
+    """With ``photometric_upsample`` the 1/8 level of a 16x32 image (2x4, below the 8-pixel
+    minimum) is compared at 8x16 and so counts; the true flow still scores best."""
+    image1, image2 = texture(), texture(shift_x=2.0)
+    levels = range(4)
+
+    def loss_of(u: float, factor: int) -> tuple[float, dict]:
+        pyramid = [constant_flow(u / 2**lv, 0.0, HEIGHT >> lv, WIDTH >> lv) for lv in levels]
+        loss, terms = unsupervised_flow_loss(
+            image1, image2, pyramid, smooth_weight=0.0, photometric_upsample=factor
+        )
+        return float(loss), terms
+
+    _, plain = loss_of(2.0, 1)
+    _, upsampled = loss_of(2.0, 4)
+    assert "photometric_level3" not in plain and "photometric_level3" in upsampled
+    assert loss_of(2.0, 4)[0] < loss_of(0.0, 4)[0]
+    with pytest.raises(ValueError, match="photometric_upsample"):
+        loss_of(2.0, 0)

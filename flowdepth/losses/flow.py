@@ -60,6 +60,27 @@ def _resize_image(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(image, size, mode="area")
 
 
+def _photometric_size(
+    level_size: tuple[int, int], image_size: tuple[int, int], factor: int
+) -> tuple[int, int]:
+    """``level_size * factor``, capped at ``image_size`` per axis."""
+    return (
+        min(level_size[0] * factor, image_size[0]),
+        min(level_size[1] * factor, image_size[1]),
+    )
+
+
+def resize_flow_pixels(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinearly resize ``flow (B, 2, h, w)`` in pixels to ``size``, rescaling u by the width
+    ratio and v by the height ratio so it stays in pixels of the new size."""
+    height, width = flow.shape[-2:]
+    if (height, width) == tuple(size):
+        return flow
+    resized = F.interpolate(flow, size, mode="bilinear", align_corners=False)
+    scale = flow.new_tensor([size[1] / width, size[0] / height]).view(1, 2, 1, 1)
+    return resized * scale
+
+
 def _masked_mean(error: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """sum(error * mask) / sum(mask) over the whole batch (0 when nothing is visible)."""
     return (error * mask).sum() / (mask.sum() + 1e-6)
@@ -86,10 +107,13 @@ def unsupervised_flow_loss(
     census: bool = False,
     alpha: float = 0.85,
     edge_weight: float = FLOW_EDGE_WEIGHT,
+    photometric_upsample: int = 1,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Multi-scale unsupervised flow loss (ARFlow's ``unFlowLoss`` recipe).
 
-    Per level ``l`` (images area-resized to the level's size):
+    Per level ``l``, at its photometric size (the level's size times
+    ``photometric_upsample``, capped at the images' size; the flow is bilinearly upsampled
+    there, in pixels of that size, and the images area-resized to it):
 
     * photometric: ``photometric_error(backward_warp(I2_l, F_l, "border"), I1_l)``
       (``alpha`` SSIM + (1 - alpha) L1), or :func:`census_error` with ``census=True``,
@@ -110,13 +134,16 @@ def unsupervised_flow_loss(
         flows_fw: pyramid t -> t+1, finest first (module docstring).
         flows_bw: pyramid t+1 -> t with the same shapes, or None.
         level_weights: photometric weight per level; default 1.0 for every level whose
-            smaller side is at least ``MIN_PHOTOMETRIC_LEVEL_SIZE`` (8) pixels, else 0.
+            photometric size has a smaller side of at least ``MIN_PHOTOMETRIC_LEVEL_SIZE``
+            (8) pixels, else 0.
         smooth_weight: overall smoothness weight (ARFlow KITTI: 50).
         smooth_level_weights: smoothness weight per level; default finest level only
             (ARFlow's ``w_sm_scales = [1, 0, 0, 0, 0]``).
         census: use the census distance instead of SSIM + L1.
         alpha: SSIM share of the photometric error.
         edge_weight: edge sensitivity of the smoothness term.
+        photometric_upsample: upsampling factor of each level's flow before its
+            photometric term (ARFlow: 4); 1 compares every level at its own size.
 
     Returns:
         ``(loss, terms)``: scalar loss; detached scalars ``"photometric"`` and
@@ -134,9 +161,15 @@ def unsupervised_flow_loss(
         for level, (fw, bw) in enumerate(zip(flows_fw, flows_bw, strict=True)):
             check_image_pair(f"flows_fw[{level}]", fw, f"flows_bw[{level}]", bw)
     num_levels = len(flows_fw)
+    if photometric_upsample < 1:
+        raise ValueError(f"photometric_upsample must be >= 1, got {photometric_upsample}")
+    image_size = tuple(image1.shape[-2:])
+    photometric_sizes = [
+        _photometric_size(tuple(f.shape[-2:]), image_size, photometric_upsample) for f in flows_fw
+    ]
     if level_weights is None:
         level_weights = tuple(
-            1.0 if min(f.shape[-2:]) >= MIN_PHOTOMETRIC_LEVEL_SIZE else 0.0 for f in flows_fw
+            1.0 if min(size) >= MIN_PHOTOMETRIC_LEVEL_SIZE else 0.0 for size in photometric_sizes
         )
     level_weights = tuple(level_weights)
     if smooth_level_weights is None:
@@ -167,25 +200,27 @@ def unsupervised_flow_loss(
         if photo_weight == 0 and smooth_level_weight == 0:
             continue
         size = tuple(flows_fw[level].shape[-2:])
+        photo_size = photometric_sizes[level]
         photo_level = image1.new_zeros(())
         smooth_level = image1.new_zeros(())
         for (target, source, flows), finest_mask in zip(directions, finest_masks, strict=True):
             flow = flows[level]
-            target_l = _resize_image(target, size)
             if photo_weight != 0:
-                check_same_spatial("flow", flow, "image", target_l)
+                target_p = _resize_image(target, photo_size)
+                flow_p = resize_flow_pixels(flow, photo_size)
+                check_same_spatial("flow", flow_p, "image", target_p)
                 reconstruction = backward_warp(
-                    _resize_image(source, size), flow, padding_mode="border"
+                    _resize_image(source, photo_size), flow_p, padding_mode="border"
                 )
                 if census:
-                    error = census_error(reconstruction, target_l)
+                    error = census_error(reconstruction, target_p)
                 else:
-                    error = photometric_error(reconstruction, target_l, alpha)
-                mask = F.interpolate(finest_mask, size, mode="nearest")
+                    error = photometric_error(reconstruction, target_p, alpha)
+                mask = F.interpolate(finest_mask, photo_size, mode="nearest")
                 photo_level = photo_level + _masked_mean(error, mask)
             if smooth_level_weight != 0:
                 smooth_level = smooth_level + second_order_flow_smoothness(
-                    flow / min(size), target_l, edge_weight
+                    flow / min(size), _resize_image(target, size), edge_weight
                 )
         photo_level = photo_level / len(directions)
         smooth_level = smooth_level / len(directions)
