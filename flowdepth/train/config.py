@@ -61,6 +61,9 @@ class LossConfig:
     ``flow_occlusion_after``: flow-training steps before the forward-backward occlusion mask
     is applied (UFlow's ``occ_after_num_steps``); until then every pixel counts. A fresh
     network's two flows disagree everywhere, so the mask would otherwise hide every pixel.
+    ``flow_photometric_upsample``: each coarse flow level is bilinearly upsampled by this
+    factor (capped at the image size) before its photometric term, as ARFlow does, so every
+    level of a small image gets a photometric signal; 1 compares each level at its own size.
     """
 
     depth_weight: float = 1.0
@@ -71,6 +74,7 @@ class LossConfig:
     flow_census: bool = False
     flow_occlusion_after: int = 500
     flow_supervision: str = "unsupervised"
+    flow_photometric_upsample: int = 4
 
 
 @dataclass
@@ -80,31 +84,69 @@ class StageConfig:
     ``name``: ``"depth"`` (encoder + depth decoder + pose), ``"flow"`` (+ flow decoder, D2F,
     dual-head masks; EMA teacher updates) or ``"f2d"`` (+ F2D). The stage ends after
     ``epochs`` epochs or ``max_steps`` optimiser steps, whichever comes first.
+    ``lr_scales`` multiplies the learning rate of named parameter groups (``encoder``,
+    ``depth`` = the depth decoder, ``flow``, ``f2d``, ``pose``; missing ones keep ``lr``),
+    e.g. ``{"depth": 0.2}`` or, on the command line, ``stages.0.lr_scales.depth=0.2``.
     """
 
     name: str
     epochs: int
     lr: float
     max_steps: int | None = None
+    lr_scales: dict[str, float] = field(default_factory=dict)
+
+
+LR_SCALE_GROUPS = ("encoder", "depth", "flow", "f2d", "pose")
+# Stabilisers of training from scratch (docs/training.md): the depth decoder learns slower
+# than the encoder and pose net in stage 1 (its disparity otherwise saturates at "infinitely
+# far" before the pose net has learned the motion), and in stage 2 the parts stage 1
+# trained move slower than the new flow branch.
+DEPTH_STAGE_LR_SCALES = {"depth": 0.2}
+FLOW_STAGE_LR_SCALES = {"encoder": 0.3, "depth": 0.3, "pose": 0.3}
 
 
 def paper_stages() -> list[StageConfig]:
-    """The paper's schedule: 20 / 20 / 5 epochs at 1e-4 / 1e-4 / 1e-5."""
+    """The paper's schedule: 20 / 20 / 5 epochs at 1e-4 / 1e-4 / 1e-5, with the rate scales
+    above (``lr_scales={}`` gives the paper's plain rates)."""
     return [
-        StageConfig("depth", epochs=20, lr=1e-4),
-        StageConfig("flow", epochs=20, lr=1e-4),
+        StageConfig("depth", epochs=20, lr=1e-4, lr_scales=dict(DEPTH_STAGE_LR_SCALES)),
+        StageConfig("flow", epochs=20, lr=1e-4, lr_scales=dict(FLOW_STAGE_LR_SCALES)),
         StageConfig("f2d", epochs=5, lr=1e-5),
     ]
 
 
 @dataclass
 class OptimizerConfig:
-    """Adam hyper-parameters shared by every stage (the learning rate is per stage)."""
+    """Adam hyper-parameters shared by every stage (the learning rate is per stage).
+
+    ``warmup_steps``: every stage ramps its learning rates linearly from ``1/warmup_steps``
+    of their value to the full value over its first ``warmup_steps`` steps (0: no ramp).
+    Each stage builds a fresh Adam, whose first steps move every weight by about the full
+    learning rate whatever the gradient's size.
+    """
 
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-8
     weight_decay: float = 0.0
     grad_clip_norm: float | None = None
+    warmup_steps: int = 50
+
+
+@dataclass
+class ModelOptions:
+    """Network options beside the variant's switches (:class:`flowdepth.models.ModelConfig`).
+
+    ``d2f_input_norm``: D2F divides encoder and depth features by their per-sample RMS.
+    ``ema_window``: the EMA teacher averages this fraction of the steps taken so far
+    (1.0: the mean-teacher ramp ``1 - 1/(n + 1)``), until ``TrainConfig.ema_decay`` caps it.
+    ``min_depth`` / ``max_depth``: the range the sigmoid disparity maps to (monodepth2's
+    options of the same names); training and evaluation both use it.
+    """
+
+    d2f_input_norm: bool = True
+    ema_window: float = 0.1
+    min_depth: float = 0.1
+    max_depth: float = 100.0
 
 
 @dataclass
@@ -116,10 +158,11 @@ class TrainConfig:
     ``checkpoint_every``: steps between periodic checkpoints (0: only at the end of each
     stage). ``threads``: ``torch.set_num_threads`` per process (None: leave as is).
     ``device``: ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
-    ``ema_decay``: the cap of the teacher decay ``min(1 - 1/(n+1), ema_decay)``.
+    ``ema_decay``: the cap of the teacher's EMA coefficient (``model.ema_window`` sets its ramp).
     """
 
     variant: str = "VI"
+    model: ModelOptions = field(default_factory=ModelOptions)
     data: DataConfig = field(default_factory=DataConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
@@ -173,6 +216,25 @@ def validate(config: TrainConfig) -> None:
             raise ConfigError(f"stages.{i}: epochs and max_steps must be >= 0")
         if stage.lr <= 0:
             raise ConfigError(f"stages.{i}.lr must be > 0, got {stage.lr}")
+        for group, scale in stage.lr_scales.items():
+            if group not in LR_SCALE_GROUPS:
+                raise ConfigError(
+                    f"stages.{i}.lr_scales: unknown group {group!r}; groups are "
+                    f"{', '.join(LR_SCALE_GROUPS)}"
+                )
+            if scale <= 0:
+                raise ConfigError(f"stages.{i}.lr_scales.{group} must be > 0, got {scale}")
+    if config.optimizer.warmup_steps < 0:
+        raise ConfigError(
+            f"optimizer.warmup_steps must be >= 0, got {config.optimizer.warmup_steps}"
+        )
+    if not 0.0 < config.model.ema_window <= 1.0:
+        raise ConfigError(f"model.ema_window must be in (0, 1], got {config.model.ema_window}")
+    if config.loss.flow_photometric_upsample < 1:
+        raise ConfigError(
+            "loss.flow_photometric_upsample must be >= 1, got "
+            f"{config.loss.flow_photometric_upsample}"
+        )
     if config.loss.flow_supervision not in ("unsupervised", "supervised", "auto"):
         raise ConfigError(
             "loss.flow_supervision must be 'unsupervised', 'supervised' or 'auto', got "
@@ -213,6 +275,14 @@ def _convert(value: Any, hint: Any, key: str) -> Any:
         if not isinstance(value, dict):
             raise ConfigError(f"{key} must be a mapping, got {value!r}")
         return _from_mapping(hint, value, key)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key} must be a mapping, got {value!r}")
+        key_hint, value_hint = typing.get_args(hint) or (str, Any)
+        return {
+            _convert(k, key_hint, f"{key}.{k}"): _convert(v, value_hint, f"{key}.{k}")
+            for k, v in value.items()
+        }
     if origin in (list, tuple):
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key} must be a list, got {value!r}")

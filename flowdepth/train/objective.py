@@ -93,7 +93,7 @@ class TrainingObjective(nn.Module):
         """
         color, color_aug = batch["color"], batch["color_aug"]
         image_t, image_t1 = self._frame(color_aug, 0), self._frame(color_aug, 1)
-        output = self.model(image_t, image_t1, backward=flow_loss)
+        output = self.model(image_t, image_t1, backward=flow_loss, flow=flow_loss)
 
         sources = [self._frame(color, o) for o in self.frame_offsets if o != 0]
         depth, depth_terms = depth_loss(
@@ -103,6 +103,8 @@ class TrainingObjective(nn.Module):
             batch["K"],
             batch["inv_K"],
             self._poses(color_aug),
+            min_depth=self.model.config.min_depth,
+            max_depth=self.model.config.max_depth,
             smoothness_weight=self.losses.depth_smoothness,
             automask=self.losses.automask,
             generator=generator,
@@ -130,16 +132,23 @@ class TrainingObjective(nn.Module):
         if mode == "supervised" or (mode == "auto" and has_gt):
             return supervised_flow_loss(output.flow, batch["flow_gt"], batch.get("flow_valid"))
         image_t, image_t1 = self._frame(batch["color"], 0), self._frame(batch["color"], 1)
-        options = {"smooth_weight": self.losses.flow_smoothness, "census": self.losses.flow_census}
+        options = {
+            "smooth_weight": self.losses.flow_smoothness,
+            "census": self.losses.flow_census,
+            "photometric_upsample": self.losses.flow_photometric_upsample,
+        }
+        # flow[0] is flow[1] (the finest estimate) bilinearly upsampled x4: with upsampled
+        # photometric levels, flow[1] would repeat flow[0]'s term, so it is left out.
+        flows, flows_backward = output.flow, output.flow_backward
+        if self.losses.flow_photometric_upsample > 1:
+            flows, flows_backward = flows[:1] + flows[2:], flows_backward[:1] + flows_backward[2:]
         if occlusion:
-            return unsupervised_flow_loss(
-                image_t, image_t1, output.flow, output.flow_backward, **options
-            )
+            return unsupervised_flow_loss(image_t, image_t1, flows, flows_backward, **options)
         # Both directions without the mask: a fresh network's forward and backward flows
         # disagree everywhere, so the check would mask every pixel and leave only smoothness.
-        forward, forward_terms = unsupervised_flow_loss(image_t, image_t1, output.flow, **options)
+        forward, forward_terms = unsupervised_flow_loss(image_t, image_t1, flows, **options)
         backward, backward_terms = unsupervised_flow_loss(
-            image_t1, image_t, output.flow_backward, **options
+            image_t1, image_t, flows_backward, **options
         )
         terms = {k: (forward_terms[k] + backward_terms[k]) / 2 for k in forward_terms}
         return (forward + backward) / 2, terms

@@ -10,7 +10,8 @@ Variant I (separate monodepth2 + PWC-Net) has no D2F/F2D: its ``depth`` stage tr
 depth net and pose net, ``flow`` adds the separate PWC-Net, and ``f2d`` fine-tunes both at
 the stage's learning rate. Every stage freezes everything, unfreezes its set, and builds a
 fresh Adam over exactly that set (so Adam moments never leak from one stage's parameter
-set into the next).
+set into the next), with an optional linear warm-up of the learning rate and per-group rate
+scales (``StageConfig.lr_scales``).
 """
 
 from __future__ import annotations
@@ -82,19 +83,53 @@ def select_trainable(model: nn.Module, pose_net: nn.Module, plan: StagePlan) -> 
     trainable.extend(pose_net.parameters())
     for parameter in trainable:
         parameter.requires_grad_(True)
-    if hasattr(model, "set_stage"):
-        model.set_stage(plan.name)
+    if hasattr(model, "enable_f2d"):
+        model.enable_f2d("f2d" in plan.groups)
     return trainable
 
 
-def build_optimizer(
-    parameters: list[nn.Parameter], stage: StageConfig, options: OptimizerConfig
-) -> torch.optim.Adam:
-    """Adam over ``parameters`` at the stage's learning rate."""
+def optimizer_groups(
+    model: nn.Module, pose_net: nn.Module, plan: StagePlan, stage: StageConfig
+) -> list[dict]:
+    """Adam parameter groups of a stage: each of its parameter groups (and the pose net) at
+    ``stage.lr * stage.lr_scales.get(group, 1)``, groups of equal rate merged.
+
+    The parameters are those :func:`select_trainable` returns, in its order.
+    """
+    groups = model.parameter_groups()
+    named = [(name, groups[name]) for name in plan.groups]
+    named.append(("pose", list(pose_net.parameters())))
+    by_rate: dict[float, list[nn.Parameter]] = {}
+    seen: set[int] = set()
+    for name, parameters in named:
+        rate = stage.lr * stage.lr_scales.get(name, 1.0)
+        for parameter in parameters:
+            if id(parameter) not in seen:
+                seen.add(id(parameter))
+                by_rate.setdefault(rate, []).append(parameter)
+    return [{"params": params, "lr": rate, "base_lr": rate} for rate, params in by_rate.items()]
+
+
+def build_optimizer(groups: list[dict], options: OptimizerConfig) -> torch.optim.Adam:
+    """Adam over the parameter ``groups`` of :func:`optimizer_groups`."""
     return torch.optim.Adam(
-        parameters,
-        lr=stage.lr,
+        groups,
         betas=tuple(options.betas),
         eps=options.eps,
         weight_decay=options.weight_decay,
     )
+
+
+def warmup_factor(stage_step: int, warmup_steps: int) -> float:
+    """Learning-rate factor of a stage's step ``stage_step`` (from 0): a linear ramp from
+    ``1 / warmup_steps`` to 1 over the first ``warmup_steps`` steps, then 1."""
+    if warmup_steps <= 0:
+        return 1.0
+    return min(1.0, (stage_step + 1) / warmup_steps)
+
+
+def set_warmup_lr(optimizer: torch.optim.Optimizer, stage_step: int, warmup_steps: int) -> None:
+    """Set every group's ``lr`` to its ``base_lr`` times :func:`warmup_factor`."""
+    factor = warmup_factor(stage_step, warmup_steps)
+    for group in optimizer.param_groups:
+        group["lr"] = group["base_lr"] * factor

@@ -48,7 +48,14 @@ from .distributed import (
 )
 from .metrics import MetricsLog, MetricWindow
 from .objective import TrainingObjective
-from .stages import StagePlan, build_optimizer, plan_stage, select_trainable
+from .stages import (
+    StagePlan,
+    build_optimizer,
+    optimizer_groups,
+    plan_stage,
+    select_trainable,
+    set_warmup_lr,
+)
 from .state import NonFiniteLossError, TrainResult, TrainState, resolve_resume_path
 
 # Spreads the sampler seeds of different stages apart (stage k, epoch e -> k * this + e).
@@ -62,7 +69,14 @@ def build_networks(config: TrainConfig) -> tuple[nn.Module, nn.Module]:
     """The depth + flow network of ``config.variant`` and a fresh pose network."""
     from flowdepth.models import FlowDepthNet, ModelConfig, PoseNet
 
-    model_config = ModelConfig.variant(config.variant, ema_decay=config.ema_decay)
+    model_config = ModelConfig.variant(
+        config.variant,
+        ema_decay=config.ema_decay,
+        ema_window=config.model.ema_window,
+        d2f_input_norm=config.model.d2f_input_norm,
+        min_depth=config.model.min_depth,
+        max_depth=config.model.max_depth,
+    )
     return FlowDepthNet(model_config), PoseNet()
 
 
@@ -161,7 +175,9 @@ class Trainer:
         stage = self.config.stages[index]
         plan = plan_stage(index, stage, self.model)
         parameters = select_trainable(self.model, self.pose_net, plan)
-        optimizer = build_optimizer(parameters, stage, self.config.optimizer)
+        optimizer = build_optimizer(
+            optimizer_groups(self.model, self.pose_net, plan, stage), self.config.optimizer
+        )
         if self._optimizer_state is not None:
             optimizer.load_state_dict(self._optimizer_state)
             self._optimizer_state = None
@@ -191,13 +207,13 @@ class Trainer:
                     )
                     if self.state.global_step % self.config.log_every == 0:
                         now = time.perf_counter()
-                        self._log(plan, stage, window, now - last_time)
+                        self._log(plan, optimizer, window, now - last_time)
                         last_time = now
                     if self.state.stage_step >= total:
                         break
                     if len(result.losses) >= budget:
                         if window.steps:
-                            self._log(plan, stage, window, time.perf_counter() - last_time)
+                            self._log(plan, optimizer, window, time.perf_counter() - last_time)
                         self._save("last.pt", optimizer)
                         return False
                     every = self.config.checkpoint_every
@@ -209,7 +225,7 @@ class Trainer:
         finally:
             bar.close()
         if window.steps:  # the stage's last steps since the previous row
-            self._log(plan, stage, window, time.perf_counter() - last_time)
+            self._log(plan, optimizer, window, time.perf_counter() - last_time)
         self.state = TrainState(
             stage_index=index + 1,
             global_step=self.state.global_step,
@@ -277,6 +293,7 @@ class Trainer:
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self._check_gradients(parameters, plan)
+        set_warmup_lr(optimizer, self.state.stage_step, self.config.optimizer.warmup_steps)
         optimizer.step()
         if plan.updates_teacher:
             self.model.update_teacher(self.state.ema_updates)
@@ -324,7 +341,11 @@ class Trainer:
     # --- logging and checkpoints ---------------------------------------------------------
 
     def _log(
-        self, plan: StagePlan, stage: StageConfig, window: MetricWindow, seconds: float
+        self,
+        plan: StagePlan,
+        optimizer: torch.optim.Optimizer,
+        window: MetricWindow,
+        seconds: float,
     ) -> None:
         steps = window.steps
         means = window.flush()
@@ -336,7 +357,7 @@ class Trainer:
                 "stage": plan.name,
                 "stage_index": plan.index,
                 "epoch": self.state.epoch,
-                "lr": stage.lr,
+                "lr": optimizer.param_groups[0]["lr"],
                 "steps_per_second": steps / seconds if seconds > 0 else None,
                 **means,
             }
