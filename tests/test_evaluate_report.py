@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from flowdepth.evaluate import TABLE_KEYS, format_table, measure_fps, write_csv, write_json
+from flowdepth.evaluate.report import summarise_runs
 
 ROW_VI = {
     "model": "VI",
@@ -97,3 +98,19 @@ def test_measure_fps_times_the_callable():
     assert result["input_size"] == [320, 1024] and result["iters"] == 5
     with pytest.raises(ValueError, match="iters"):
         measure_fps(work, iters=0)
+
+
+def test_summarise_runs_gives_mean_and_sample_std_per_group_and_the_table_prints_them():
+    rows = [
+        {"model": "II", "seed": 0, "params": 20.0e6, "epe": 3.0, "description": "d"},
+        {"model": "II", "seed": 1, "params": 20.0e6, "epe": 5.0, "description": "d"},
+        {"model": "VI", "seed": 0, "params": 21.0e6, "epe": 4.0, "abs_rel": None},
+    ]
+    two, one = summarise_runs(rows)
+    assert (two["model"], two["runs"], two["seed"], two["params"]) == ("II", 2, 0, 20.0e6)
+    assert two["epe"] == 4.0 and two["epe_std"] == pytest.approx(np.sqrt(2.0))
+    assert "params_std" not in two and two["description"] == "d"
+    assert (one["epe"], one["epe_std"], one["runs"]) == (4.0, 0.0, 1)
+    assert "abs_rel_std" not in one
+    table = format_table([two], columns=["model", "epe"])
+    assert "4.00 ± 1.41" in table

@@ -9,6 +9,7 @@ are resized to the network's size and the flow is resized back to the ground tru
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,9 +20,11 @@ import torch.nn.functional as F
 from ..data.kitti import KittiFlowDataset, KittiRawDataset, load_gt_depths
 from ..evaluate import FlowMetrics, evaluate_depth, format_table, measure_fps, resize_flow
 from ..evaluate import write_json as write_json_file
+from ..evaluate.mask_metrics import MaskSeparation
 from ..models import FlowDepthNet, count_parameters
 
 DEPTH_SPLIT = Path("splits") / "eigen" / "test_files.txt"
+STUDENT_KEYS = ("epe", "epe_noc", "fl_all", "rigid_mask_auc", "nonrigid_mask_auc")
 DEPTH_GT = Path("splits") / "eigen" / "gt_depths.npz"
 
 
@@ -93,7 +96,12 @@ def evaluate_depth_split(
         out = model.predict(colors[:, 0], colors[:, 1])  # colors: (B, 2, 3, H, W)
         disps.extend(d[0].numpy() for d in out.disp_t[0].float().cpu())
     result = evaluate_depth(
-        disps, gt_depths[:count], pred_type="sigmoid_disp", median_scaling=median_scaling
+        disps,
+        gt_depths[:count],
+        pred_type="sigmoid_disp",
+        median_scaling=median_scaling,
+        disp_min_depth=model.config.min_depth,
+        disp_max_depth=model.config.max_depth,
     )
     metrics = dict(result.metrics)
     if median_scaling:
@@ -103,23 +111,43 @@ def evaluate_depth_split(
     return metrics
 
 
+def has_dual_head(model: torch.nn.Module) -> bool:
+    """True for the variants with dual-head masks (V and VI)."""
+    return bool(getattr(getattr(model, "config", None), "dual_head", False))
+
+
 @torch.inference_mode()
 def evaluate_flow_split(
     model: FlowDepthNet, flow_root: Path, height: int, width: int, *, max_images: int | None = None
 ) -> dict:
-    """KITTI-devkit flow metrics (EPE, EPE-noc, Fl-all) of ``model`` on ``flow_root``, and
-    the EPE of zero flow on the same pixels (``zero_flow_epe``, the baseline to beat)."""
+    """KITTI-devkit flow metrics (EPE, EPE-noc, Fl-all) of ``model`` on ``flow_root``, the
+    EPE / EPE-noc of zero flow on the same pixels (``zero_flow_epe``, ``zero_flow_epe_noc``:
+    the baseline to beat), and the mean length of the predicted and the ground-truth flow
+    over the valid pixels (``flow_magnitude``, ``gt_flow_magnitude``, px).
+
+    For dual-head variants, when the data has object maps, also ``rigid_mask_auc`` (ROC AUC
+    of the rigid head's mask, head 0, as a score for the static scene) and
+    ``nonrigid_mask_auc`` (head 1's mask as a score for moving objects); see
+    :mod:`flowdepth.evaluate.mask_metrics`.
+    """
     dataset = KittiFlowDataset(flow_root)
     device = model_device(model)
     metrics, zero_flow = FlowMetrics(), FlowMetrics()
+    separation = MaskSeparation()
+    magnitude = gt_magnitude = pixels = 0.0
+    with_masks = has_dual_head(model)
     count = len(dataset) if max_images is None else min(max_images, len(dataset))
     for index in range(count):
         item = dataset[index]
         gt_height, gt_width = item["image1"].shape[-2:]
         image1 = _network_input(item["image1"][None].to(device), height, width)
         image2 = _network_input(item["image2"][None].to(device), height, width)
-        flow = model.predict(image1, image2).flow[0][0].float().cpu()
-        flow = resize_flow(flow, gt_height, gt_width)
+        if with_masks and "obj_map" in item:
+            out = model(image1, image2)  # the full forward also returns the masks
+            separation.update(out.masks_t[0][0], item["obj_map"])
+        else:
+            out = model.predict(image1, image2)
+        flow = resize_flow(out.flow[0][0].float().cpu(), gt_height, gt_width)
         ground_truth = (
             item["flow_occ"],
             item["valid_occ"][0],
@@ -128,14 +156,40 @@ def evaluate_flow_split(
         )
         metrics.update(flow, *ground_truth)
         zero_flow.update(torch.zeros_like(flow), *ground_truth)
-    summary = metrics.compute()
-    return {
+        valid = item["valid_occ"][0]
+        magnitude += float(flow.norm(dim=0)[valid].sum())
+        gt_magnitude += float(item["flow_occ"].norm(dim=0)[valid].sum())
+        pixels += float(valid.sum())
+    summary, zero_summary = metrics.compute(), zero_flow.compute()
+    row = {
         "epe": summary["epe"],
         "epe_noc": summary["epe_noc"],
         "fl_all": summary["fl_all"],
-        "zero_flow_epe": zero_flow.compute()["epe"],
+        "zero_flow_epe": zero_summary["epe"],
+        "zero_flow_epe_noc": zero_summary["epe_noc"],
+        "flow_magnitude": magnitude / pixels if pixels else None,
+        "gt_flow_magnitude": gt_magnitude / pixels if pixels else None,
         "flow_images": count,
     }
+    aucs = separation.compute()
+    if len(aucs) >= 2:
+        row["rigid_mask_auc"] = aucs[0]
+        row["nonrigid_mask_auc"] = None if aucs[1] is None else 1.0 - aucs[1]
+    return row
+
+
+def student_model(model: torch.nn.Module) -> torch.nn.Module | None:
+    """A copy of ``model`` whose EMA teacher holds the student's weights, or None without EMA.
+
+    In eval mode the teacher runs (the paper drops the student at inference), so evaluating
+    this copy scores the student flow branch under the same protocol.
+    """
+    teacher = getattr(model, "teacher", None)
+    if teacher is None:
+        return None
+    clone = copy.deepcopy(model)
+    clone.teacher.teacher.load_state_dict(clone.flow_branch.state_dict())
+    return clone
 
 
 def inference_fps(model: FlowDepthNet, height: int, width: int, iters: int = 5) -> float:
@@ -159,8 +213,14 @@ def evaluate_model(
     median_scaling: bool = True,
     max_images: int | None = None,
     fps_iters: int = 5,
+    with_student: bool = True,
 ) -> dict:
-    """All metrics of Table I (depth, flow, params, FPS) for ``model`` on ``data_root``."""
+    """All metrics of Table I (depth, flow, params, FPS) for ``model`` on ``data_root``.
+
+    Flow is scored for the network as it runs at inference (the EMA teacher, for variants
+    with EMA) and, with ``with_student``, for the student flow branch too (``student_epe``,
+    ``student_epe_noc``, ``student_fl_all``, and the mask AUCs for dual-head variants).
+    """
     roots = find_dataset_roots(data_root)
     was_training = model.training
     model.eval()
@@ -179,6 +239,14 @@ def evaluate_model(
             )
         if roots.flow is not None:
             row.update(evaluate_flow_split(model, roots.flow, height, width, max_images=max_images))
+            student = student_model(model) if with_student else None
+            if student is not None:
+                student_row = evaluate_flow_split(
+                    student.eval(), roots.flow, height, width, max_images=max_images
+                )
+                row.update(
+                    {f"student_{k}": student_row[k] for k in STUDENT_KEYS if k in student_row}
+                )
         if fps_iters > 0:
             row["fps"] = inference_fps(model, height, width, iters=fps_iters)
     finally:

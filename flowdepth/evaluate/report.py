@@ -54,10 +54,13 @@ TABLE_COLUMNS: tuple[tuple[str, str, Callable[[Any], str]], ...] = (
 TABLE_KEYS = tuple(key for key, _, _ in TABLE_COLUMNS)
 
 
-def _cell(value: Any, formatter: Callable[[Any], str]) -> str:
+def _cell(value: Any, formatter: Callable[[Any], str], spread: Any = None) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return MISSING
-    return formatter(value).replace("|", "\\|")
+    text = formatter(value)
+    if spread is not None and not (isinstance(spread, float) and math.isnan(spread)):
+        text += " ± " + formatter(spread).rstrip("%M")
+    return text.replace("|", "\\|")
 
 
 def format_table(rows: Sequence[Mapping[str, Any]], *, columns: Sequence[str] | None = None) -> str:
@@ -82,8 +85,48 @@ def format_table(rows: Sequence[Mapping[str, Any]], *, columns: Sequence[str] | 
         "|" + "---|" * len(chosen),
     ]
     for row in rows:
-        lines.append("| " + " | ".join(_cell(row.get(key), fmt) for key, _, fmt in chosen) + " |")
+        cells = (_cell(row.get(key), fmt, row.get(f"{key}_std")) for key, _, fmt in chosen)
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def summarise_runs(
+    rows: Sequence[Mapping[str, Any]],
+    group_key: str = "model",
+    *,
+    plain_keys: Sequence[str] = ("params", "seed"),
+) -> list[dict[str, Any]]:
+    """Mean and sample standard deviation of every numeric key over the rows of each group.
+
+    Rows of one ``row[group_key]`` (e.g. the seeds of one variant) become one row holding
+    ``key`` = the mean and ``key_std`` = the standard deviation (``ddof=1``; 0 for a single
+    run) of each numeric value, ``runs`` = the group's size, and the group's first values of
+    the non-numeric keys and of ``plain_keys`` (the same in every run, or an identifier).
+    :func:`format_table` prints such rows as ``mean ± std``. Groups keep the order of their
+    first row; ``None`` values are left out of a key's statistics.
+
+    >>> rows = [{"model": "VI", "epe": 2.0}, {"model": "VI", "epe": 4.0}]
+    >>> summary = summarise_runs(rows)[0]
+    >>> summary["epe"], round(summary["epe_std"], 3), summary["runs"]
+    (3.0, 1.414, 2)
+    """
+    groups: dict[Any, list[Mapping[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault(row.get(group_key), []).append(row)
+    summary = []
+    for members in groups.values():
+        merged: dict[str, Any] = {}
+        for key in dict.fromkeys(k for row in members for k in row):
+            values = [row.get(key) for row in members if row.get(key) is not None]
+            numeric = [v for v in values if isinstance(v, int | float) and not isinstance(v, bool)]
+            if values and len(numeric) == len(values) and key not in plain_keys:
+                merged[key] = float(np.mean(numeric))
+                merged[f"{key}_std"] = float(np.std(numeric, ddof=1)) if len(numeric) > 1 else 0.0
+            elif values:
+                merged[key] = values[0]
+        merged["runs"] = len(members)
+        summary.append(merged)
+    return summary
 
 
 def to_jsonable(obj: Any) -> Any:
