@@ -21,6 +21,9 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--sequences", type=int, default=None, help="number of sequences")
+    p.add_argument(
+        "--test-sequences", type=int, default=None, help="sequences held out for testing"
+    )
     p.add_argument("--frames", type=int, default=None, help="frames per sequence")
     p.add_argument("--moving-objects", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
@@ -35,6 +38,7 @@ def _run_generate(args: argparse.Namespace) -> None:
         height=args.height,
         width=args.width,
         num_sequences=args.sequences,
+        num_test_sequences=args.test_sequences,
         frames_per_sequence=args.frames,
         num_moving_objects=args.moving_objects,
         seed=args.seed,
@@ -128,13 +132,22 @@ def _add_ablation(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="a few minutes instead of ~45")
     p.add_argument("--variants", default="I,II,III,IV,V,VI")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps per stage")
+    p.add_argument(
+        "--seeds", type=int, default=1, help="train each variant with seeds 0..N-1 (mean ± std)"
+    )
     p.set_defaults(func=_run_ablation)
 
 
 def _run_ablation(args: argparse.Namespace) -> None:
     from .apps.ablation import run_ablation
 
-    run_ablation(args.out, quick=args.quick, variants=args.variants.split(","), steps=args.steps)
+    run_ablation(
+        args.out,
+        quick=args.quick,
+        variants=args.variants.split(","),
+        steps=args.steps,
+        seeds=args.seeds,
+    )
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:

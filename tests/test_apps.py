@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from flowdepth.apps.ablation import check_findings, format_findings
 from flowdepth.apps.demo import DemoSettings, run_demo
 from flowdepth.apps.evaluation import evaluate_checkpoint, find_dataset_roots
 from flowdepth.apps.predict import frame_pairs, predict_paths
@@ -22,6 +23,7 @@ TINY = DemoSettings(
     height=64,
     width=128,
     sequences=2,
+    test_sequences=1,
     frames_per_sequence=5,
     batch_size=1,
     steps=(1, 1, 1),
@@ -62,8 +64,12 @@ def test_demo_writes_metrics_panels_and_checkpoint(demo_run):
     for phase in ("before", "after"):
         for key in ("abs_rel", "a1", "epe", "epe_noc", "fl_all", "params", "fps"):
             assert np.isfinite(metrics[phase][key]), (phase, key)
+    for key in ("zero_flow_epe", "zero_flow_epe_noc", "student_epe", "flow_magnitude"):
+        assert np.isfinite(metrics["after"][key]), key
+    for key in ("rigid_mask_auc", "nonrigid_mask_auc"):  # VI has dual-head masks
+        assert 0.0 <= metrics["after"][key] <= 1.0, key
     table = (out / "metrics.md").read_text()
-    assert "untrained" in table and "trained 3 steps" in table
+    assert "untrained" in table and "trained 3 steps" in table and "zero flow" in table
     panels = sorted(out.glob("panel_*.png"))
     assert len(panels) == 1
     panel = read_png(panels[0])
@@ -219,3 +225,21 @@ def test_generate_command(tmp_path, capsys):
     assert "wrote 8 frames" in capsys.readouterr().out
     roots = find_dataset_roots(tmp_path)
     assert roots.raw is not None and roots.flow is not None
+
+
+def test_ablation_findings_compare_the_change_with_the_seeds_spread():
+    summary = [
+        {"model": "I", "epe_noc": 4.0, "epe_noc_std": 0.1, "abs_rel": 0.30, "abs_rel_std": 0.01},
+        {"model": "II", "epe_noc": 3.0, "epe_noc_std": 0.2, "abs_rel": 0.35, "abs_rel_std": 0.01},
+        {"model": "V", "epe_noc": 3.1, "epe_noc_std": 0.5},
+    ]
+    verdicts = {f["finding"]: f["verdict"] for f in check_findings(summary)}
+    assert verdicts == {
+        "D2F improves flow": "reproduced",  # -1.0, larger than the 0.2 spread
+        "D2F costs a little depth accuracy": "reproduced",  # a rise was predicted
+        "dual-head improves flow (without EMA)": "within the spread",
+    }
+    summary[2]["epe_noc"] = 4.0
+    verdicts = {f["finding"]: f["verdict"] for f in check_findings(summary)}
+    assert verdicts["dual-head improves flow (without EMA)"] == "opposite"
+    assert "| D2F improves flow | I → II | epe_noc |" in format_findings(check_findings(summary))

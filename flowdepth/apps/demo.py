@@ -23,17 +23,25 @@ from .evaluation import _network_input, evaluate_model, find_dataset_roots
 
 @dataclass(frozen=True)
 class DemoSettings:
-    """Sizes of the demo run; the defaults fit a few minutes on 2 CPU cores."""
+    """Sizes of the demo run; the defaults fit in 10 minutes on 2 CPU cores.
+
+    12 rendered sequences, the last 2 held out for testing: with the earlier 3 training
+    sequences the network fitted its few scenes and predicted nearly zero flow on the test
+    scene, while rendering costs seconds.
+    """
 
     height: int = 64
     width: int = 192
-    sequences: int = 4
+    sequences: int = 12
+    test_sequences: int = 2
     frames_per_sequence: int = 24
     batch_size: int = 4
-    # ~1.5 / 2.3 / 1.9 s per step on 2 idle cores at 64x192, batch 4: about 8 minutes in all.
-    steps: tuple[int, int, int] = (100, 110, 30)  # depth, flow, f2d stages
-    # 2x the paper's rates (1e-4, 1e-4, 1e-5): the demo trains for minutes, not epochs.
-    learning_rates: tuple[float, float, float] = (2e-4, 2e-4, 2e-5)
+    # ~0.6 / 1.3 / 1.6 s per step on 2 idle cores at 64x192, batch 4: about 8 minutes in all.
+    steps: tuple[int, int, int] = (150, 250, 40)  # depth, flow, f2d stages
+    # The paper's rates (1e-4, 1e-4, 1e-5), flow and F2D stages at 2x: the demo trains
+    # for minutes, not epochs.
+    learning_rates: tuple[float, float, float] = (1e-4, 2e-4, 2e-5)
+    warmup_steps: int = 50
     variant: str = "VI"
     seed: int = 0
     panels: int = 3
@@ -41,13 +49,15 @@ class DemoSettings:
 
 def train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads: int | None):
     """The :class:`TrainConfig` of a demo-sized run of ``settings.variant``."""
-    from ..train import StageConfig, TrainConfig
-    from ..train.config import DataConfig
+    from ..train import TrainConfig
+    from ..train.config import DataConfig, OptimizerConfig, paper_stages
 
-    names = ("depth", "flow", "f2d")
+    # the paper's stages and their rate scales, at the demo's rates and lengths
     stages = [
-        StageConfig(name, epochs=10_000, lr=lr, max_steps=steps)
-        for name, steps, lr in zip(names, settings.steps, settings.learning_rates, strict=True)
+        dataclasses.replace(stage, epochs=10_000, lr=lr, max_steps=steps)
+        for stage, steps, lr in zip(
+            paper_stages(), settings.steps, settings.learning_rates, strict=True
+        )
     ]
     return TrainConfig(
         variant=settings.variant,
@@ -58,6 +68,7 @@ def train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads:
             generate_if_missing=False,
         ),
         stages=stages,
+        optimizer=OptimizerConfig(warmup_steps=settings.warmup_steps),
         batch_size=settings.batch_size,
         seed=settings.seed,
         threads=threads,
@@ -72,6 +83,7 @@ def prepare_synthetic_data(data_dir: Path, settings: DemoSettings) -> Path:
         height=settings.height,
         width=settings.width,
         num_sequences=settings.sequences,
+        num_test_sequences=settings.test_sequences,
         frames_per_sequence=settings.frames_per_sequence,
         seed=settings.seed,
     )
@@ -116,6 +128,30 @@ def _write_panels(model, flow_root: Path, settings: DemoSettings, out_dir: Path)
     return paths
 
 
+def flow_summary(metrics: dict) -> str:
+    """How the trained flow compares with zero flow (and the student, the dual-head masks)."""
+    lines = [
+        f"trained flow: EPE {metrics['epe']:.2f} = "
+        f"{metrics['epe'] / metrics['zero_flow_epe']:.2f}x zero flow ({metrics['zero_flow_epe']:.2f}), "
+        f"EPE-noc {metrics['epe_noc']:.2f} = "
+        f"{metrics['epe_noc'] / metrics['zero_flow_epe_noc']:.2f}x zero flow "
+        f"({metrics['zero_flow_epe_noc']:.2f}); mean |flow| {metrics['flow_magnitude']:.2f} px "
+        f"(ground truth {metrics['gt_flow_magnitude']:.2f} px)"
+    ]
+    if metrics.get("student_epe") is not None:
+        lines.append(
+            f"EMA student flow: EPE {metrics['student_epe']:.2f}, "
+            f"EPE-noc {metrics['student_epe_noc']:.2f} (the teacher above runs at inference)"
+        )
+    if metrics.get("rigid_mask_auc") is not None:
+        lines.append(
+            f"dual-head masks as a static-scene score: ROC AUC {metrics['rigid_mask_auc']:.2f} "
+            f"(rigid head), {metrics['nonrigid_mask_auc']:.2f} (non-rigid head); 1 = high "
+            "exactly on the static scene, 0 = exactly on moving objects, 0.5 = no separation"
+        )
+    return "\n".join(lines)
+
+
 def run_demo(
     out_dir: str | Path = "demo_output",
     *,
@@ -152,6 +188,12 @@ def run_demo(
     rows = [
         {"model": settings.variant, "description": "untrained", **before},
         {"model": settings.variant, "description": f"trained {result.global_step} steps", **after},
+        {
+            "model": "-",
+            "description": "zero flow (baseline)",
+            "epe": after["zero_flow_epe"],
+            "epe_noc": after["zero_flow_epe_noc"],
+        },
     ]
     table = format_table(rows)
     (out / "metrics.md").write_text(table + "\n")
@@ -163,7 +205,8 @@ def run_demo(
     minutes = (time.perf_counter() - started) / 60
     print()
     print(table)
-    print(f"(zero flow scores EPE {after['zero_flow_epe']:.2f} on the same pairs)")
+    print()
+    print(flow_summary(after))
     print()
     print(f"demo finished in {minutes:.1f} min; outputs in {out}/:")
     print("  metrics.md, metrics.json    before vs after training")

@@ -9,16 +9,19 @@ from dataclasses import asdict, dataclass, fields
 class SyntheticConfig:
     """What :func:`flowdepth.data.synthetic.generate_dataset` renders.
 
-    The defaults give a small dataset (4 sequences of 24 frames at 128x416) that renders in
-    seconds on a 2-core CPU. Sizes are in pixels, distances in metres, speeds in metres per
-    frame (KITTI records at 10 Hz, so 1 m/frame is 36 km/h).
+    The defaults give a small dataset (12 sequences of 24 frames at 128x416, the last 2 held
+    out for testing) that renders in well under a minute on a 2-core CPU. Fewer training
+    sequences are cheaper to render but too few scenes to learn flow that carries over to
+    the test scenes: trained on 3, the network predicted nearly zero flow on the held-out
+    one. Sizes are in pixels, distances in metres, speeds in metres per frame (KITTI records
+    at 10 Hz, so 1 m/frame is 36 km/h).
     """
 
     height: int = 128
     width: int = 416
-    num_sequences: int = 4
+    num_sequences: int = 12
     frames_per_sequence: int = 24
-    num_test_sequences: int = 1  # the last sequences: eigen test split + KITTI-flow pairs
+    num_test_sequences: int = 2  # the last sequences: eigen test split + KITTI-flow pairs
     seed: int = 0
     num_moving_objects: int = 3  # per sequence, independently moving boxes (cars)
     num_static_objects: int = 4  # per sequence, parked boxes
