@@ -38,9 +38,10 @@ class DemoSettings:
     batch_size: int = 4
     # ~0.6 / 1.3 / 1.6 s per step on 2 idle cores at 64x192, batch 4: about 8 minutes in all.
     steps: tuple[int, int, int] = (150, 250, 40)  # depth, flow, f2d stages
-    # The paper's rates (1e-4, 1e-4, 1e-5), flow and F2D stages at 2x: the demo trains
-    # for minutes, not epochs.
-    learning_rates: tuple[float, float, float] = (1e-4, 2e-4, 2e-5)
+    # The paper's rates. A 2x flow rate, once used to make up for the short run, ended
+    # variant II trained on its own test frames at 0.94x the zero-flow EPE instead of 0.65x
+    # (docs/training.md).
+    learning_rates: tuple[float, float, float] = (1e-4, 1e-4, 1e-5)
     warmup_steps: int = 50
     variant: str = "VI"
     seed: int = 0
