@@ -193,6 +193,15 @@ def dual_head_correlation(f1, m1, f2, m2, max_displacement, dilation_patch, weig
     ]
 
 
+def warp_correlation(f1, f2, flow, max_displacement, dilation_patch, weight):
+    """``correlation(f1, backward_warp(f2, flow, "zeros"))``, the gradients by the chain rule
+    through the two loop oracles above."""
+    warped, _ = backward_warp(f2, flow, "zeros", torch.zeros(f2.shape, dtype=torch.float64))
+    out, (grad_f1, grad_warped) = correlation(f1, warped, max_displacement, dilation_patch, weight)
+    _, (grad_f2, grad_flow) = backward_warp(f2, flow, "zeros", grad_warped)
+    return out, [grad_f1, grad_f2, grad_flow]
+
+
 def _pair(value) -> tuple[int, int]:
     return (value, value) if isinstance(value, int) else tuple(value)
 

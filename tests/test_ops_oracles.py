@@ -180,6 +180,24 @@ def test_dual_head_correlation_matches_oracle(backend, dtype, case):
     )
 
 
+@pytest.mark.parametrize("dtype", DTYPES, ids=DTYPE_IDS)
+@pytest.mark.parametrize("case", range(len(SHAPES)), ids=SHAPE_IDS)
+def test_warp_correlation_matches_oracle(backend, dtype, case):
+    (b, c, h, w), layout = SHAPES[case]
+    max_displacement, dilation_patch = CORRELATION_ARGS[case]
+    f1 = make((b, c, h, w), dtype=dtype, layout=layout, seed=case)
+    f2 = make((b, c, h, w), dtype=dtype, layout=layout, seed=case + 20)
+    flow = make((b, 2, h, w), dtype=dtype, layout=layout, seed=case + 40, scale=2.5)
+    check(
+        flowdepth_ops.warp_correlation,
+        oracles.warp_correlation,
+        [f1, f2, flow],
+        [max_displacement, dilation_patch],
+        dtype,
+        seed=case,
+    )
+
+
 # --- the spatial-correlation-sampler shim -----------------------------------------------------
 
 COMPAT_CASES = [
