@@ -26,7 +26,13 @@ from flowdepth.data.synthetic.render import pair_truth, render_frame
 from flowdepth.data.synthetic.scene import make_sequence
 
 CONFIG = SyntheticConfig(
-    height=32, width=96, num_sequences=3, frames_per_sequence=5, seed=1, val_every=4
+    height=32,
+    width=96,
+    num_sequences=3,
+    num_test_sequences=1,
+    frames_per_sequence=5,
+    seed=1,
+    val_every=4,
 )
 
 
