@@ -146,9 +146,10 @@ def flow_summary(metrics: dict) -> str:
         )
     if metrics.get("rigid_mask_auc") is not None:
         lines.append(
-            f"dual-head masks as a static-scene score: ROC AUC {metrics['rigid_mask_auc']:.2f} "
-            f"(rigid head), {metrics['nonrigid_mask_auc']:.2f} (non-rigid head); 1 = high "
-            "exactly on the static scene, 0 = exactly on moving objects, 0.5 = no separation"
+            f"dual-head masks, ROC AUC: rigid head vs the static scene "
+            f"{metrics['rigid_mask_auc']:.2f}, non-rigid head vs the moving objects "
+            f"{metrics['nonrigid_mask_auc']:.2f} (1 = perfect, 0.5 = no separation, below 0.5 = "
+            "the head marks the other part)"
         )
     return "\n".join(lines)
 
