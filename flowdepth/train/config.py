@@ -51,7 +51,7 @@ class DataConfig:
 
 @dataclass
 class LossConfig:
-    """Weights of the loss terms (DESIGN.md section 4).
+    """Weights of the loss terms (the switches beyond the paper: docs/training.md).
 
     ``flow_supervision``: ``"unsupervised"`` (photometric + occlusion + smoothness, the
     default), ``"supervised"`` (multi-scale EPE; the batches must carry ``flow_gt``) or
