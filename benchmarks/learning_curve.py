@@ -36,6 +36,9 @@ CURVE_KEYS = (
     "zero_flow_epe_noc",
     "student_epe",
     "student_epe_noc",
+    "flow_magnitude",
+    "identical_pair_flow_ratio",
+    "student_identical_pair_flow_ratio",
     "rigid_mask_auc",
     "nonrigid_mask_auc",
 )
@@ -49,13 +52,17 @@ def prepare_data(data_dir: Path, synthetic: SyntheticConfig) -> Path:
     return data_dir
 
 
-def seconds_per_step(config, stage_names: tuple[str, ...], probe_dir: Path) -> dict[str, float]:
+def seconds_per_step(
+    config, stage_names: tuple[str, ...], probe_dir: Path, overrides: list[str]
+) -> dict[str, float]:
     """Wall time of one training step per stage, from a throw-away 3-step run of each stage
-    (the faster of its last two steps, as the trainer logs them; checkpoint writes excluded)."""
+    with the run's ``overrides`` (the faster of its last two steps, as the trainer logs them;
+    checkpoint writes excluded)."""
     probe = load_config(
         None,
         [
             *config_overrides(config),
+            *overrides,
             f"output_dir={json.dumps(str(probe_dir))}",
             "log_every=1",
             *(f"stages.{i}.max_steps=3" for i in range(len(stage_names))),
@@ -164,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     config = load_config(None, base)
     names = tuple(stage.name for stage in config.stages)
-    step_seconds = seconds_per_step(config, names, out / "probe")
+    step_seconds = seconds_per_step(config, names, out / "probe", args.overrides)
     budget = args.minutes * 60
     steps = [
         max(1, int(share * budget / step_seconds[n]))

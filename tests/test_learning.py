@@ -17,6 +17,7 @@ import torch.nn.functional as F
 
 from flowdepth.apps.evaluation import evaluate_model
 from flowdepth.data.synthetic import SyntheticConfig, generate_dataset
+from flowdepth.losses.flow import supervised_flow_loss
 from flowdepth.models import FlowDepthNet, ModelConfig, PoseNet
 from flowdepth.train import Trainer, load_config
 from flowdepth.train.config import LossConfig, OptimizerConfig, TrainConfig
@@ -29,9 +30,12 @@ from flowdepth.train.stages import (
     select_trainable,
     set_warmup_lr,
 )
+from flowdepth_ops import backward_warp
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
+MATCHING_STEPS = 150
+MATCHING_RATE = 1e-3
 SHIFT = 2.0  # px: frame t+1 is frame t moved right by this much, so the flow is (+2, 0)
 
 
@@ -101,6 +105,55 @@ def test_the_first_flow_steps_do_not_blow_the_photometric_loss_up():
         loss.backward()
         optimizer.step()
     assert max(photometric) <= 1.3 * photometric[0], photometric
+
+
+def shifted_pairs(batch: int, generator: torch.Generator, max_shift: float = 6.0):
+    """Pairs of smooth random textures (64x128), the second moved by one random (u, v) per
+    pair in [-max_shift, max_shift] px: the flow is that constant, which nothing in the first
+    frame predicts. Returns ``(image_t, image_t1, flow)``, flow (B, 2, 64, 128)."""
+    height, width = 64, 128
+    texture = torch.rand(batch, 3, height // 4, width // 4, generator=generator)
+    image_t = F.interpolate(texture, scale_factor=4, mode="bicubic", align_corners=False)
+    image_t = image_t.clamp(0, 1)
+    shift = (torch.rand(batch, 2, 1, 1, generator=generator) * 2 - 1) * max_shift
+    flow = shift.expand(batch, 2, height, width).contiguous()
+    image_t1 = backward_warp(image_t, -flow, "border")  # image_t1(p + flow) = image_t(p)
+    return image_t, image_t1, flow
+
+
+@pytest.mark.slow
+def test_the_flow_branch_learns_to_match_the_two_frames():
+    """Supervised on pairs whose flow is a random shift, variant II's flow branch must come to
+    read its cost volumes within 150 steps: EPE well below zero flow and, for the pair
+    (image_t, image_t), far less flow than for the real pair. Without the cost volume's
+    feature normalisation the same run ends at EPE 0.43x zero flow with an identical-pair
+    flow ratio of 0.25 (0.33x and 0.17 with it); at the paper's 1e-4 neither reads the cost
+    volume in 150 steps, which is why the rate here is the flow branch's capacity to match,
+    not the training recipe."""
+    torch.manual_seed(0)
+    model = FlowDepthNet(ModelConfig.variant("II")).train()
+    optimizer = torch.optim.Adam(model.flow_branch.parameters(), lr=MATCHING_RATE)
+    generator = torch.Generator().manual_seed(1)
+    warmup = OptimizerConfig().warmup_steps
+    for step in range(MATCHING_STEPS):
+        for group in optimizer.param_groups:
+            group["lr"] = MATCHING_RATE * min(1.0, (step + 1) / warmup)
+        image_t, image_t1, flow = shifted_pairs(4, generator)
+        loss, _ = supervised_flow_loss(model(image_t, image_t1).flow[1:], flow)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    image_t, image_t1, flow = shifted_pairs(8, torch.Generator().manual_seed(99))
+    model.eval()
+    with torch.no_grad():
+        predicted = model(image_t, image_t1).flow[0]
+        identical = model(image_t, image_t).flow[0]
+    inner = (slice(None), slice(None), slice(8, -8), slice(8, -8))  # away from the border
+    epe = float((predicted - flow)[inner].norm(dim=1).mean())
+    zero_flow_epe = float(flow[inner].norm(dim=1).mean())
+    ratio = float(identical[inner].norm(dim=1).mean() / predicted[inner].norm(dim=1).mean())
+    assert epe < 0.4 * zero_flow_epe, (epe, zero_flow_epe)
+    assert ratio < 0.21, ratio
 
 
 def test_the_pass_rule_needs_flow_well_below_zero_flow_and_depth_below_untrained():

@@ -21,6 +21,7 @@ from flowdepth.models import (
     transformation_from_parameters,
 )
 from flowdepth.models.ema import EMATeacher, ema_coefficient
+from flowdepth.models.exchange import cost_volume, pixel_normalise
 from flowdepth.models.params import PAPER_PARAMS_M, parameter_table
 
 RESNET18_WITHOUT_FC = 11_176_512  # torchvision resnet18: 11,689,512 minus fc (513,000)
@@ -241,3 +242,34 @@ def test_parameter_table_against_paper():
     assert everything - count_parameters(model) == sum(
         p.numel() for p in model.flow_branch.parameters()
     )
+
+
+def test_normalised_cost_volume_scores_a_perfect_match_one_at_any_scale():
+    generator = torch.Generator().manual_seed(3)
+    features = torch.randn(2, 5, 7, 9, generator=generator)
+    scales = torch.rand(2, 1, 7, 9, generator=generator) * 50 + 0.01  # per pixel
+    scaled = features * scales
+    normalised = pixel_normalise(scaled)
+    assert torch.allclose(normalised.square().mean(dim=1), torch.ones(2, 7, 9), atol=1e-5)
+    cost = cost_volume(scaled, scaled * 3, None, None, 2, normalise=True)
+    centre = cost.shape[1] // 2
+    assert torch.allclose(cost[:, centre], torch.ones(2, 7, 9), atol=1e-5)
+    reference = cost_volume(features, features, None, None, 2, normalise=True)
+    assert torch.allclose(cost, reference, atol=1e-5)
+    assert (cost <= 1 + 1e-5).all()
+    assert pixel_normalise(torch.zeros(1, 4, 2, 2)).abs().max() == 0  # warped-in zeros stay
+
+
+@pytest.mark.parametrize("variant", ["I", "II", "VI"])
+def test_cost_volume_norm_switches_the_normalisation(variant):
+    torch.manual_seed(0)
+    images = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    plain = FlowDepthNet(ModelConfig.variant(variant, cost_volume_norm=False)).eval()
+    normalised = FlowDepthNet(ModelConfig.variant(variant)).eval()
+    normalised.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        flow_plain = plain.predict(*images).flow[0]
+        flow_normalised = normalised.predict(*images).flow[0]
+        again = normalised.predict(*images).flow[0]
+    assert torch.equal(flow_normalised, again)
+    assert not torch.allclose(flow_plain, flow_normalised)

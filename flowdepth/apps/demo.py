@@ -139,6 +139,12 @@ def flow_summary(metrics: dict) -> str:
         f"({metrics['zero_flow_epe_noc']:.2f}); mean |flow| {metrics['flow_magnitude']:.2f} px "
         f"(ground truth {metrics['gt_flow_magnitude']:.2f} px)"
     ]
+    if metrics.get("identical_pair_flow_ratio") is not None:
+        lines.append(
+            f"flow for the pair (frame t, frame t) / flow for (t, t+1): "
+            f"{metrics['identical_pair_flow_ratio']:.2f} (near 0: the flow matches the two "
+            "frames; near 1: it comes from frame t's appearance alone)"
+        )
     if metrics.get("student_epe") is not None:
         lines.append(
             f"EMA student flow: EPE {metrics['student_epe']:.2f}, "

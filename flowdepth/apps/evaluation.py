@@ -24,7 +24,14 @@ from ..evaluate.mask_metrics import MaskSeparation
 from ..models import FlowDepthNet, count_parameters
 
 DEPTH_SPLIT = Path("splits") / "eigen" / "test_files.txt"
-STUDENT_KEYS = ("epe", "epe_noc", "fl_all", "rigid_mask_auc", "nonrigid_mask_auc")
+STUDENT_KEYS = (
+    "epe",
+    "epe_noc",
+    "fl_all",
+    "identical_pair_flow_ratio",
+    "rigid_mask_auc",
+    "nonrigid_mask_auc",
+)
 DEPTH_GT = Path("splits") / "eigen" / "gt_depths.npz"
 
 
@@ -125,6 +132,12 @@ def evaluate_flow_split(
     the baseline to beat), and the mean length of the predicted and the ground-truth flow
     over the valid pixels (``flow_magnitude``, ``gt_flow_magnitude``, px).
 
+    ``identical_pair_flow_ratio`` is the mean length of the flow predicted for the pair
+    (image1, image1), over that of (image1, image2): a network that matches the two frames
+    predicts no motion for identical frames (ratio near 0); one that predicts flow from the
+    first frame's appearance alone (a scene prior, e.g. "the road expands towards the
+    camera") predicts the same flow for both pairs (ratio near 1), however low its EPE.
+
     For dual-head variants, when the data has object maps, also ``rigid_mask_auc`` (ROC AUC
     of the rigid head's mask, head 0, as a score for the static scene) and
     ``nonrigid_mask_auc`` (head 1's mask as a score for moving objects); see
@@ -134,7 +147,7 @@ def evaluate_flow_split(
     device = model_device(model)
     metrics, zero_flow = FlowMetrics(), FlowMetrics()
     separation = MaskSeparation()
-    magnitude = gt_magnitude = pixels = 0.0
+    magnitude = gt_magnitude = identical_magnitude = pixels = 0.0
     with_masks = has_dual_head(model)
     count = len(dataset) if max_images is None else min(max_images, len(dataset))
     for index in range(count):
@@ -148,6 +161,8 @@ def evaluate_flow_split(
         else:
             out = model.predict(image1, image2)
         flow = resize_flow(out.flow[0][0].float().cpu(), gt_height, gt_width)
+        identical = model.predict(image1, image1).flow[0][0].float().cpu()
+        identical = resize_flow(identical, gt_height, gt_width)
         ground_truth = (
             item["flow_occ"],
             item["valid_occ"][0],
@@ -159,6 +174,7 @@ def evaluate_flow_split(
         valid = item["valid_occ"][0]
         magnitude += float(flow.norm(dim=0)[valid].sum())
         gt_magnitude += float(item["flow_occ"].norm(dim=0)[valid].sum())
+        identical_magnitude += float(identical.norm(dim=0)[valid].sum())
         pixels += float(valid.sum())
     summary, zero_summary = metrics.compute(), zero_flow.compute()
     row = {
@@ -169,6 +185,7 @@ def evaluate_flow_split(
         "zero_flow_epe_noc": zero_summary["epe_noc"],
         "flow_magnitude": magnitude / pixels if pixels else None,
         "gt_flow_magnitude": gt_magnitude / pixels if pixels else None,
+        "identical_pair_flow_ratio": identical_magnitude / magnitude if magnitude else None,
         "flow_images": count,
     }
     aucs = separation.compute()
@@ -261,7 +278,12 @@ def load_trained_model(checkpoint: str | Path) -> tuple[FlowDepthNet, dict]:
     from ..train.trainer import build_networks
 
     payload = load_checkpoint(checkpoint)
-    config = from_dict(payload["config"])
+    stored = payload["config"]
+    model_options = stored.get("model", {})
+    if "cost_volume_norm" not in model_options:
+        # written before the option existed: those networks trained on the plain correlation
+        stored = {**stored, "model": {**model_options, "cost_volume_norm": False}}
+    config = from_dict(stored)
     model, _ = build_networks(config)
     model.load_state_dict(payload["model"])
     return model.eval(), payload["config"]

@@ -2,21 +2,19 @@
 
 PWC-Net follows Sun et al. (CVPR 2018): its own 6-level feature pyramid (16, 32, 64, 96, 128,
 196 channels at 1/2 .. 1/64), estimators at 1/64 .. 1/4 on ``LeakyReLU(correlation(c1,
-warp(c2)))`` with max displacement 4, deconv upsampling, context network, bilinear x4. Flow
+warp(c2)))`` with max displacement 4 (features scaled per pixel first, see
+``ModelConfig.cost_volume_norm``), deconv upsampling, context network, bilinear x4. Flow
 is in pixels of each level (the original predicts flow/20 and rescales before warping).
 """
 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
-
-from flowdepth_ops import correlation
 
 from .depth_decoder import DepthDecoder
 from .encoder import ResnetEncoder
-from .exchange import warp_to_first
+from .exchange import cost_volume, warp_to_first
 from .flow_decoder import ContextNetwork, DenseFlowEstimator, estimator_in_channels
 from .layers import (
     LEAKY_SLOPE,
@@ -81,9 +79,10 @@ class PWCNet(nn.Module):
         ``bidirectional``.
     """
 
-    def __init__(self, max_displacement: int = 4):
+    def __init__(self, max_displacement: int = 4, normalise_cost_features: bool = True):
         super().__init__()
         self.max_displacement = max_displacement
+        self.normalise_cost_features = normalise_cost_features
         cost_channels = (2 * max_displacement + 1) ** 2
         self.pyramid = FeaturePyramid()
         estimators = []
@@ -115,7 +114,9 @@ class PWCNet(nn.Module):
             first, second = pairing.first(pyramid[level]), pairing.second(pyramid[level])
             if up_flow is not None:
                 second = warp_to_first(second, up_flow)
-            cost = F.leaky_relu(correlation(first, second, self.max_displacement), LEAKY_SLOPE)
+            cost = cost_volume(
+                first, second, None, None, self.max_displacement, self.normalise_cost_features
+            )
             inputs = [cost] if order == 0 else [cost, first, up_flow, up_feat]
             estimator = self.estimators[order]
             last = order == len(ESTIMATOR_LEVELS) - 1
@@ -146,11 +147,11 @@ class PWCNet(nn.Module):
 class MonodepthPWCBaseline(nn.Module):
     """Variant I: separate monodepth2 depth network and PWC-Net; the parameter count is their sum."""
 
-    def __init__(self, max_displacement: int = 4):
+    def __init__(self, max_displacement: int = 4, normalise_cost_features: bool = True):
         super().__init__()
         self.depth_encoder = ResnetEncoder()
         self.depth_decoder = DepthDecoder(self.depth_encoder.num_ch_enc)
-        self.pwc = PWCNet(max_displacement)
+        self.pwc = PWCNet(max_displacement, normalise_cost_features)
 
     def forward(
         self,

@@ -39,6 +39,10 @@ class ModelConfig:
         d2f_input_norm: D2F divides the encoder and depth features by their per-sample RMS
             before the 1x1 fusion (a documented deviation: without it the depth features,
             which grow as stage 1 trains the decoder, blow up the untrained flow branch).
+        cost_volume_norm: every cost volume (variant I's too) correlates features scaled to
+            unit RMS at each pixel (:func:`flowdepth.models.exchange.pixel_normalise`), so a
+            perfect match scores 1 whatever the features' scale (a documented deviation:
+            without it the flow branch learns flow from the first frame alone at CPU budgets).
     """
 
     shared_encoder: bool = True
@@ -56,6 +60,7 @@ class ModelConfig:
     min_depth: float = 0.1
     max_depth: float = 100.0
     d2f_input_norm: bool = True
+    cost_volume_norm: bool = True
 
     @classmethod
     def variant(cls, name: str, **overrides) -> ModelConfig:

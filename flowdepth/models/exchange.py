@@ -105,6 +105,16 @@ class DualHeadMaskNet(nn.Module):
         return torch.sigmoid(self.head(x))
 
 
+def pixel_normalise(x: torch.Tensor) -> torch.Tensor:
+    """Scale each pixel's feature vector of ``x (N, C, h, w)`` to unit RMS over its C channels.
+
+    The correlation (a mean over channels) of two such vectors is their cosine similarity:
+    1 for a perfect match, whatever scale the features have. All-zero vectors (samples
+    warped from outside the image) stay zero.
+    """
+    return F.normalize(x, dim=1, eps=NORMALISE_EPS) * x.shape[1] ** 0.5
+
+
 def warp_to_first(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     """Backward-warp second-frame ``x (N, C, h, w)`` by ``flow (N, 2, h, w)``; samples outside
     the image are zeroed (PWC-Net's warp mask)."""
@@ -117,16 +127,20 @@ def cost_volume(
     first_masks: torch.Tensor | None,
     second_masks: torch.Tensor | None,
     max_displacement: int,
+    normalise: bool = False,
 ) -> torch.Tensor:
     """``LeakyReLU_0.1`` of the correlation of Ψ_t and Ψ̄_t (paper Eq. 1).
 
     Args:
         first, second: (N, C, h, w) Φ_t and the (already warped) Φ̄_t.
         first_masks, second_masks: (N, K, h, w) dual-head masks, or both ``None``.
+        normalise: correlate :func:`pixel_normalise`-d Φ (the masks still weight them).
 
     Returns:
         (N, (2d+1)^2, h, w).
     """
+    if normalise:
+        first, second = pixel_normalise(first), pixel_normalise(second)
     if first_masks is None:
         cost = correlation(first, second, max_displacement)
     else:

@@ -52,6 +52,8 @@ class FlowBranch(nn.Module):
         mask_hidden_channels: width of the first 3x3 conv of each mask net.
         max_displacement: cost-volume range d (D = 2d + 1).
         normalise_fusion_inputs: D2F divides its inputs by their RMS (:class:`D2FFusion`).
+        normalise_cost_features: correlate per-pixel normalised features
+            (:func:`~flowdepth.models.exchange.cost_volume`).
     """
 
     num_levels = 4
@@ -65,11 +67,13 @@ class FlowBranch(nn.Module):
         mask_hidden_channels: int = 16,
         max_displacement: int = 4,
         normalise_fusion_inputs: bool = True,
+        normalise_cost_features: bool = True,
     ):
         super().__init__()
         if len(fused_channels) != self.num_levels:
             raise ValueError(f"fused_channels needs {self.num_levels} values, got {fused_channels}")
         self.max_displacement = max_displacement
+        self.normalise_cost_features = normalise_cost_features
         cost_channels = (2 * max_displacement + 1) ** 2
         self.fusion = nn.ModuleList(
             D2FFusion(e, d if use_depth else 0, c, normalise_fusion_inputs)
@@ -127,7 +131,14 @@ class FlowBranch(nn.Module):
             warped = warp_to_first(second, state.up_flow)
             if second_masks is not None:
                 warped_masks = warp_to_first(second_masks, state.up_flow)
-        cost = cost_volume(first, warped, first_masks, warped_masks, self.max_displacement)
+        cost = cost_volume(
+            first,
+            warped,
+            first_masks,
+            warped_masks,
+            self.max_displacement,
+            normalise=self.normalise_cost_features,
+        )
         inputs = [cost, first_frame_features(first, first_masks)]
         if state.up_flow is not None:
             inputs += [state.up_flow, state.up_feat]

@@ -62,7 +62,7 @@ class FlowDepthNet(nn.Module):
         self.teacher: EMATeacher | None = None
         self.f2d_active = True
         if not cfg.shared_encoder:
-            self.baseline = MonodepthPWCBaseline(cfg.max_displacement)
+            self.baseline = MonodepthPWCBaseline(cfg.max_displacement, cfg.cost_volume_norm)
             if cfg.pretrained_encoder_path is not None:
                 load_torchvision_resnet18(self.baseline.depth_encoder, cfg.pretrained_encoder_path)
             return
@@ -78,6 +78,7 @@ class FlowDepthNet(nn.Module):
             mask_hidden_channels=cfg.mask_hidden_channels,
             max_displacement=cfg.max_displacement,
             normalise_fusion_inputs=cfg.d2f_input_norm,
+            normalise_cost_features=cfg.cost_volume_norm,
         )
         self.f2d = nn.ModuleList(F2DBlock(c) for c in DEPTH_CHANNELS) if cfg.f2d else None
         self.teacher = (

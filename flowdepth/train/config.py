@@ -137,6 +137,7 @@ class ModelOptions:
     """Network options beside the variant's switches (:class:`flowdepth.models.ModelConfig`).
 
     ``d2f_input_norm``: D2F divides encoder and depth features by their per-sample RMS.
+    ``cost_volume_norm``: the cost volumes correlate features scaled to unit RMS per pixel.
     ``ema_window``: the EMA teacher averages this fraction of the steps taken so far
     (1.0: the mean-teacher ramp ``1 - 1/(n + 1)``), until ``TrainConfig.ema_decay`` caps it.
     ``min_depth`` / ``max_depth``: the range the sigmoid disparity maps to (monodepth2's
@@ -144,6 +145,7 @@ class ModelOptions:
     """
 
     d2f_input_norm: bool = True
+    cost_volume_norm: bool = True
     ema_window: float = 0.1
     min_depth: float = 0.1
     max_depth: float = 100.0
