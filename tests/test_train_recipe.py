@@ -168,3 +168,45 @@ def test_variant_one_skips_pwc_net_in_a_depth_only_forward():
     with torch.no_grad():
         out = model(*frames(), flow=False)
     assert calls[0] == 0 and out.flow == [] and len(out.disp_t) == 4
+
+
+def test_a_shifted_frame_adds_the_shift_to_the_flow():
+    from flowdepth.train.objective import shift_frame
+
+    generator = torch.Generator().manual_seed(2)
+    frame = torch.rand(2, 3, 12, 16, generator=generator)
+    shift = torch.tensor([[3.0, -2.0], [-1.0, 4.0]]).view(2, 2, 1, 1)
+    shifted = shift_frame(frame, shift)
+    for b in range(2):
+        u, v = int(shift[b, 0]), int(shift[b, 1])
+        # shifted(y + v, x + u) == frame(y, x) wherever both lie inside the image
+        ys, xs = slice(max(0, -v), 12 - max(0, v)), slice(max(0, -u), 16 - max(0, u))
+        moved = shifted[b, :, ys.start + v : ys.stop + v, xs.start + u : xs.stop + u]
+        assert torch.equal(moved, frame[b, :, ys, xs])
+
+
+def test_the_pair_shift_reaches_the_flow_branch_and_its_loss_only():
+    from flowdepth.train.config import LossConfig
+    from flowdepth.train.objective import TrainingObjective
+
+    torch.manual_seed(0)
+    # eval mode: in training mode batch norm would let the shifted frame into frame t's depth
+    model, pose = FlowDepthNet(ModelConfig.variant("II")).eval(), PoseNet().eval()
+    seen = []
+    model.register_forward_pre_hook(lambda module, args: seen.append(args[1].clone()))
+    color = torch.rand(2, 3, 3, 64, 64)
+    K = torch.eye(4).repeat(2, 1, 1)
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = 37.0, 123.0, 32.0, 32.0
+    batch = {"color": color, "color_aug": color, "K": K, "inv_K": torch.linalg.inv(K)}
+    terms = {}
+    for limit in (0, 3):
+        objective = TrainingObjective(model, pose, LossConfig(flow_pair_shift=limit), (0, -1, 1))
+        generator = torch.Generator().manual_seed(4)
+        with torch.no_grad():
+            _, terms[limit] = objective(batch, flow_loss=True, occlusion=False, generator=generator)
+    assert torch.equal(seen[0], color[:, 2])  # frame t+1 as given without the shift
+    assert not torch.equal(seen[1], color[:, 2])  # shifted with it
+    assert terms[0]["depth"] == terms[3]["depth"]  # the depth loss reads the unshifted frames
+    assert terms[0]["flow"] != terms[3]["flow"]
+    with pytest.raises(ConfigError, match="flow_pair_shift"):
+        load_config(None, ["loss.flow_pair_shift=-1"])

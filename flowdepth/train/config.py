@@ -64,6 +64,11 @@ class LossConfig:
     ``flow_photometric_upsample``: each coarse flow level is bilinearly upsampled by this
     factor (capped at the image size) before its photometric term, as ARFlow does, so every
     level of a small image gets a photometric signal; 1 compares each level at its own size.
+    ``flow_pair_shift``: in the flow stages, translate frame t+1 of every training pair by a
+    random whole number of pixels in ``[-flow_pair_shift, flow_pair_shift]`` per axis before
+    the network and the flow loss see it (the depth loss keeps the unshifted frames): flow the
+    first frame's appearance cannot predict, so the flow branch has to match (0: off;
+    docs/training.md).
     """
 
     depth_weight: float = 1.0
@@ -75,6 +80,7 @@ class LossConfig:
     flow_occlusion_after: int = 500
     flow_supervision: str = "unsupervised"
     flow_photometric_upsample: int = 4
+    flow_pair_shift: int = 0
 
 
 @dataclass
@@ -232,6 +238,8 @@ def validate(config: TrainConfig) -> None:
         )
     if not 0.0 < config.model.ema_window <= 1.0:
         raise ConfigError(f"model.ema_window must be in (0, 1], got {config.model.ema_window}")
+    if config.loss.flow_pair_shift < 0:
+        raise ConfigError(f"loss.flow_pair_shift must be >= 0, got {config.loss.flow_pair_shift}")
     if config.loss.flow_photometric_upsample < 1:
         raise ConfigError(
             "loss.flow_photometric_upsample must be >= 1, got "

@@ -18,6 +18,7 @@ from torch import nn
 
 from flowdepth.losses import depth_loss, supervised_flow_loss, unsupervised_flow_loss
 from flowdepth.models.pose import transformation_from_parameters
+from flowdepth_ops import backward_warp
 
 from .config import LossConfig
 
@@ -93,6 +94,9 @@ class TrainingObjective(nn.Module):
         """
         color, color_aug = batch["color"], batch["color_aug"]
         image_t, image_t1 = self._frame(color_aug, 0), self._frame(color_aug, 1)
+        shift = self._pair_shift(image_t1) if flow_loss else None
+        if shift is not None:
+            image_t1 = shift_frame(image_t1, shift)
         output = self.model(image_t, image_t1, backward=flow_loss, flow=flow_loss)
 
         sources = [self._frame(color, o) for o in self.frame_offsets if o != 0]
@@ -112,15 +116,29 @@ class TrainingObjective(nn.Module):
         loss = self.losses.depth_weight * depth
         terms = {"depth": depth.detach(), **{f"depth/{k}": v for k, v in depth_terms.items()}}
         if flow_loss:
-            flow, flow_terms = self._flow_loss(batch, output, occlusion)
+            flow, flow_terms = self._flow_loss(batch, output, occlusion, shift)
             loss = loss + self.losses.flow_weight * flow
             terms["flow"] = flow.detach()
             terms.update({f"flow/{k}": v for k, v in flow_terms.items()})
         terms["loss"] = loss.detach()
         return loss, terms
 
+    def _pair_shift(self, frames: torch.Tensor) -> torch.Tensor | None:
+        """(B, 2, 1, 1) whole-pixel shifts of frame t+1 (``LossConfig.flow_pair_shift``), or None;
+        drawn from torch's global generator, so the depth loss's ``generator`` is untouched."""
+        limit = self.losses.flow_pair_shift
+        if limit == 0:
+            return None
+        shape = (frames.shape[0], 2, 1, 1)
+        shift = torch.randint(-limit, limit + 1, shape)
+        return shift.to(device=frames.device, dtype=frames.dtype)
+
     def _flow_loss(
-        self, batch: dict[str, torch.Tensor], output, occlusion: bool
+        self,
+        batch: dict[str, torch.Tensor],
+        output,
+        occlusion: bool,
+        shift: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict]:
         mode = self.losses.flow_supervision
         has_gt = "flow_gt" in batch
@@ -130,8 +148,11 @@ class TrainingObjective(nn.Module):
                 "dataset has none (use 'unsupervised' or 'auto')"
             )
         if mode == "supervised" or (mode == "auto" and has_gt):
-            return supervised_flow_loss(output.flow, batch["flow_gt"], batch.get("flow_valid"))
+            flow_gt = batch["flow_gt"] if shift is None else batch["flow_gt"] + shift
+            return supervised_flow_loss(output.flow, flow_gt, batch.get("flow_valid"))
         image_t, image_t1 = self._frame(batch["color"], 0), self._frame(batch["color"], 1)
+        if shift is not None:
+            image_t1 = shift_frame(image_t1, shift)
         options = {
             "smooth_weight": self.losses.flow_smoothness,
             "census": self.losses.flow_census,
@@ -152,3 +173,11 @@ class TrainingObjective(nn.Module):
         )
         terms = {k: (forward_terms[k] + backward_terms[k]) / 2 for k in forward_terms}
         return (forward + backward) / 2, terms
+
+
+def shift_frame(frame: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """``frame (B, C, H, W)`` translated by ``shift (B, 2, 1, 1)`` whole pixels (u along W, v
+    along H; border padding), so that ``out(p + shift) = frame(p)``: the flow from any first
+    frame to ``out`` is the flow to ``frame`` plus ``shift``."""
+    flow = (-shift).expand(-1, -1, *frame.shape[-2:]).contiguous()
+    return backward_warp(frame, flow, "border")
