@@ -9,9 +9,12 @@ import pytest
 import torch
 from torch import nn
 
-from flowdepth.apps.evaluation import evaluate_flow_split
+from flowdepth.apps.evaluation import evaluate_flow_split, load_trained_model
 from flowdepth.data.synthetic import SyntheticConfig, generate_dataset
 from flowdepth.models import ModelConfig
+from flowdepth.train.checkpoint import save_checkpoint
+from flowdepth.train.config import TrainConfig
+from flowdepth.train.trainer import build_networks
 
 
 @pytest.fixture(scope="module")
@@ -67,11 +70,6 @@ def test_zero_flow_has_no_ratio(flow_root):
 
 
 def test_checkpoints_from_before_the_cost_volume_norm_load_without_it(tmp_path):
-    from flowdepth.apps.evaluation import load_trained_model
-    from flowdepth.train.checkpoint import save_checkpoint
-    from flowdepth.train.config import TrainConfig
-    from flowdepth.train.trainer import build_networks
-
     config = TrainConfig(variant="II").to_dict()
     model, _ = build_networks(TrainConfig(variant="II"))
     old = {**config, "model": {k: v for k, v in config["model"].items() if k != "cost_volume_norm"}}

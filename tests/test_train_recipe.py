@@ -8,7 +8,8 @@ import torch
 
 from flowdepth.models import FlowDepthNet, ModelConfig, PoseNet
 from flowdepth.models.exchange import D2FFusion, F2DBlock
-from flowdepth.train.config import ConfigError, StageConfig, TrainConfig, load_config
+from flowdepth.train.config import ConfigError, LossConfig, StageConfig, TrainConfig, load_config
+from flowdepth.train.objective import TrainingObjective, shift_frame
 from flowdepth.train.stages import (
     optimizer_groups,
     plan_stage,
@@ -171,8 +172,6 @@ def test_variant_one_skips_pwc_net_in_a_depth_only_forward():
 
 
 def test_a_shifted_frame_adds_the_shift_to_the_flow():
-    from flowdepth.train.objective import shift_frame
-
     generator = torch.Generator().manual_seed(2)
     frame = torch.rand(2, 3, 12, 16, generator=generator)
     shift = torch.tensor([[3.0, -2.0], [-1.0, 4.0]]).view(2, 2, 1, 1)
@@ -186,9 +185,6 @@ def test_a_shifted_frame_adds_the_shift_to_the_flow():
 
 
 def test_the_pair_shift_reaches_the_flow_branch_and_its_loss_only():
-    from flowdepth.train.config import LossConfig
-    from flowdepth.train.objective import TrainingObjective
-
     torch.manual_seed(0)
     # eval mode: in training mode batch norm would let the shifted frame into frame t's depth
     model, pose = FlowDepthNet(ModelConfig.variant("II")).eval(), PoseNet().eval()

@@ -115,7 +115,12 @@ class PWCNet(nn.Module):
             if up_flow is not None:
                 second = warp_to_first(second, up_flow)
             cost = cost_volume(
-                first, second, None, None, self.max_displacement, self.normalise_cost_features
+                first,
+                second,
+                None,
+                None,
+                self.max_displacement,
+                normalise=self.normalise_cost_features,
             )
             inputs = [cost] if order == 0 else [cost, first, up_flow, up_feat]
             estimator = self.estimators[order]
