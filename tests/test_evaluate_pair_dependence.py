@@ -3,6 +3,7 @@ from the first frame alone (``identical_pair_flow_ratio``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import pytest
@@ -69,11 +70,19 @@ def test_zero_flow_has_no_ratio(flow_root):
     assert row["identical_pair_flow_ratio"] is None
 
 
-def test_checkpoints_from_before_the_cost_volume_norm_load_without_it(tmp_path):
-    config = TrainConfig(variant="II").to_dict()
-    model, _ = build_networks(TrainConfig(variant="II"))
-    old = {**config, "model": {k: v for k, v in config["model"].items() if k != "cost_volume_norm"}}
+@pytest.mark.parametrize(
+    ("option", "before", "now"),
+    [("cost_volume_norm", False, True), ("mask_activation", "sigmoid", "softmax")],
+)
+def test_checkpoints_from_before_an_option_load_with_what_they_were_trained_with(
+    tmp_path, option, before, now
+):
+    config = TrainConfig(variant="VI")
+    config.model = dataclasses.replace(config.model, **{option: now})
+    stored = config.to_dict()
+    model, _ = build_networks(config)
+    old = {**stored, "model": {k: v for k, v in stored["model"].items() if k != option}}
     save_checkpoint(tmp_path / "old.pt", {"config": old, "model": model.state_dict()})
-    save_checkpoint(tmp_path / "new.pt", {"config": config, "model": model.state_dict()})
-    assert load_trained_model(tmp_path / "old.pt")[0].config.cost_volume_norm is False
-    assert load_trained_model(tmp_path / "new.pt")[0].config.cost_volume_norm is True
+    save_checkpoint(tmp_path / "new.pt", {"config": stored, "model": model.state_dict()})
+    assert getattr(load_trained_model(tmp_path / "old.pt")[0].config, option) == before
+    assert getattr(load_trained_model(tmp_path / "new.pt")[0].config, option) == now

@@ -182,8 +182,12 @@ def learning_data(tmp_path_factory):
 def test_a_short_staged_run_learns_flow_and_depth(learning_data, tmp_path):
     """Variant II (shared encoder + D2F) through the three stages for a few dozen steps,
     trained on the frames it is then scored on (this tests that the recipe learns, not that
-    it generalises): flow EPE falls clearly below zero flow, the flow has a plausible size,
-    depth beats the untrained net. The warm-up is shortened to fit the short stages."""
+    it generalises): flow EPE falls clearly below zero flow, the flow has a plausible size and
+    comes from matching the two frames (for the pair (t, t) the network predicts far less flow
+    than for (t, t+1); a recipe that learns a prior from frame t alone scores ~1 there), depth
+    beats the untrained net. The warm-up is shortened to fit the short stages; 160 flow steps
+    because the matching starts after the warm-up (at 100: EPE 0.85x zero flow, flow 0.44x the
+    ground truth's length; at 160: 0.61x, 0.64x, identical-pair ratio 0.28)."""
     config = load_config(
         None,
         [
@@ -199,7 +203,8 @@ def test_a_short_staged_run_learns_flow_and_depth(learning_data, tmp_path):
             "progress=false",
             "threads=2",
             "stages.0.max_steps=40",
-            "stages.1.max_steps=100",
+            "stages.1.max_steps=160",
+            "stages.1.epochs=40",
             "stages.2.max_steps=5",
         ],
     )
@@ -208,3 +213,4 @@ def test_a_short_staged_run_learns_flow_and_depth(learning_data, tmp_path):
     trainer.fit()
     trained = evaluate_model(trainer.model, learning_data, 64, 128, fps_iters=0)
     assert failed_criteria(untrained, trained) == [], (untrained, trained)
+    assert trained["identical_pair_flow_ratio"] < 0.5, trained

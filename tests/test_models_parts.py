@@ -21,7 +21,7 @@ from flowdepth.models import (
     transformation_from_parameters,
 )
 from flowdepth.models.ema import EMATeacher, ema_coefficient
-from flowdepth.models.exchange import cost_volume, pixel_normalise
+from flowdepth.models.exchange import DualHeadMaskNet, cost_volume, pixel_normalise
 from flowdepth.models.params import PAPER_PARAMS_M, parameter_table
 
 RESNET18_WITHOUT_FC = 11_176_512  # torchvision resnet18: 11,689,512 minus fc (513,000)
@@ -215,6 +215,8 @@ def test_config_variants_and_validation():
         ModelConfig(shared_encoder=False)
     with pytest.raises(ValueError, match="fused_channels"):
         ModelConfig(fused_channels=(8, 8))
+    with pytest.raises(ValueError, match="mask_activation"):
+        ModelConfig(mask_activation="relu")
 
 
 def test_parameter_table_against_paper():
@@ -273,3 +275,29 @@ def test_cost_volume_norm_switches_the_normalisation(variant):
         again = normalised.predict(*images).flow[0]
     assert torch.equal(flow_normalised, again)
     assert not torch.allclose(flow_plain, flow_normalised)
+
+
+@pytest.mark.parametrize("first", [True, False])
+def test_softmax_masks_share_one_unit_per_pixel_and_sigmoid_masks_do_not(first):
+    """Each head's mask lies in (0, 1) either way; the softmax ones sum to 1 over the heads,
+    so they cannot all shrink towards 0 together (the sigmoid masks' collapse)."""
+    torch.manual_seed(0)
+    features = torch.randn(2, 8, 5, 7)
+    previous = None if first else torch.rand(2, 3, 3, 4)
+    softmax = DualHeadMaskNet(8, 4, 3, first, "softmax")
+    sigmoid = DualHeadMaskNet(8, 4, 3, first)
+    sigmoid.load_state_dict(softmax.state_dict())
+    with torch.no_grad():
+        shared, independent = softmax(features, previous), sigmoid(features, previous)
+    assert shared.shape == independent.shape == (2, 3, 5, 7)
+    assert ((shared > 0) & (shared < 1)).all() and ((independent > 0) & (independent < 1)).all()
+    assert torch.allclose(shared.sum(dim=1), torch.ones(2, 5, 7), atol=1e-6)
+    assert not torch.allclose(independent.sum(dim=1), torch.ones(2, 5, 7), atol=1e-2)
+    with pytest.raises(ValueError, match="activation"):
+        DualHeadMaskNet(8, 4, 3, first, "tanh")
+
+
+def test_mask_activation_reaches_every_mask_net():
+    model = FlowDepthNet(ModelConfig.variant("V", mask_activation="sigmoid"))
+    assert {net.activation for net in model.flow_branch.mask_nets} == {"sigmoid"}
+    assert {net.activation for net in FlowDepthNet().flow_branch.mask_nets} == {"softmax"}

@@ -49,14 +49,15 @@ def test_warmup_ramps_every_group_linearly_then_holds():
 
 def test_lr_scales_set_each_groups_rate():
     """The flow stage's default scales: the encoder, depth decoder and pose net (trained in
-    stage 1) at 0.3 x lr, the new flow branch at lr; together exactly the stage's trainable
-    set. In stage 1 only the depth decoder is slowed."""
+    stage 1) at 0.3 x lr, the new flow branch at 10 x lr; together exactly the stage's
+    trainable set. In stage 1 only the depth decoder is slowed."""
     model, pose = build("VI"), PoseNet()
     stages = TrainConfig().stages
     plan = plan_stage(1, stages[1], model)
     trainable = select_trainable(model, pose, plan)
     fast, slow = sorted(optimizer_groups(model, pose, plan, stages[1]), key=lambda g: -g["lr"])
-    assert fast["lr"] == stages[1].lr and slow["lr"] == pytest.approx(0.3 * stages[1].lr)
+    assert fast["lr"] == pytest.approx(10 * stages[1].lr)
+    assert slow["lr"] == pytest.approx(0.3 * stages[1].lr)
     groups = model.parameter_groups()
     assert {id(p) for p in fast["params"]} == {id(p) for p in groups["flow"]}
     slow_ids = {id(p) for p in slow["params"]}

@@ -33,9 +33,10 @@ DESCRIPTIONS = {
     "VI": "IV + dual-head",
 }
 QUICK_STEPS = (20, 20, 10)
-# 6 variants x 3 seeds in <= 2 h on 2 cores: ~0.6 / 1.3 / 1.6 s per depth / flow / F2D
-# step at 64x192, batch 4, plus ~20 s of evaluation -> ~390 s per run.
-FULL_STEPS = (150, 180, 30)
+# 6 variants x 3 seeds in ~2 h on a 2-core Sapphire Rapids VM: ~0.6 / 1.7 / 2.1 s per depth /
+# flow / F2D step at 64x192, batch 4 (the matching term makes a flow step ~1.3x as long),
+# plus ~20 s of evaluation -> ~410 s per run. A 2-core AMD EPYC VM takes about 2.3x as long.
+FULL_STEPS = (150, 140, 30)
 
 # The paper's directional claims (Sec. IV-A): (finding, from, to, metric); lower is better.
 PAPER_FINDINGS: tuple[tuple[str, str, str, str], ...] = (

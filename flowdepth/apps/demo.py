@@ -36,11 +36,12 @@ class DemoSettings:
     test_sequences: int = 2
     frames_per_sequence: int = 24
     batch_size: int = 4
-    # ~0.6 / 1.3 / 1.6 s per step on 2 idle cores at 64x192, batch 4: about 8 minutes in all.
-    steps: tuple[int, int, int] = (150, 250, 40)  # depth, flow, f2d stages
-    # The paper's rates. A 2x flow rate, once used to make up for the short run, ended
-    # variant II trained on its own test frames at 0.94x the zero-flow EPE instead of 0.65x
-    # (docs/training.md).
+    # 200 flow steps, not 250: the matching term makes a flow step ~1.3x as long, and this
+    # keeps the demo's wall time (docs/training.md has the step costs).
+    steps: tuple[int, int, int] = (150, 200, 40)  # depth, flow, f2d stages
+    # The paper's stage rates (the flow stage's scales then speed up the flow branch). A 2x
+    # stage rate, once used to make up for the short run, ended variant II trained on its
+    # own test frames at 0.94x the zero-flow EPE instead of 0.65x (docs/training.md).
     learning_rates: tuple[float, float, float] = (1e-4, 1e-4, 1e-5)
     warmup_steps: int = 50
     variant: str = "VI"

@@ -271,6 +271,11 @@ def evaluate_model(
     return row
 
 
+# Model options whose default changed after checkpoints were written without them: such a
+# checkpoint's network was built (and trained) with the value here.
+OPTIONS_BEFORE_THEY_EXISTED = {"cost_volume_norm": False, "mask_activation": "sigmoid"}
+
+
 def load_trained_model(checkpoint: str | Path) -> tuple[FlowDepthNet, dict]:
     """The network stored in a training checkpoint, in eval mode, and the run's config dict."""
     from ..train import load_checkpoint
@@ -280,9 +285,8 @@ def load_trained_model(checkpoint: str | Path) -> tuple[FlowDepthNet, dict]:
     payload = load_checkpoint(checkpoint)
     stored = payload["config"]
     model_options = stored.get("model", {})
-    if "cost_volume_norm" not in model_options:
-        # written before the option existed: those networks trained on the plain correlation
-        stored = {**stored, "model": {**model_options, "cost_volume_norm": False}}
+    missing = {k: v for k, v in OPTIONS_BEFORE_THEY_EXISTED.items() if k not in model_options}
+    stored = {**stored, "model": {**missing, **model_options}}
     config = from_dict(stored)
     model, _ = build_networks(config)
     model.load_state_dict(payload["model"])

@@ -32,6 +32,8 @@ class ModelConfig:
         fused_channels: D2F output channels at 1/32, 1/16, 1/8, 1/4 (open in the paper;
             chosen to bring the parameter counts close to Table I).
         mask_hidden_channels: first conv width of each mask net (open in the paper).
+        mask_activation: ``"sigmoid"`` per head (paper Eq. 2) or ``"softmax"`` over the K
+            heads (a documented deviation that keeps the masks from collapsing together).
         heads: K of the dual-head mechanism.
         max_displacement: cost-volume range.
         min_depth, max_depth: the depth range the sigmoid disparity maps to (monodepth2's
@@ -55,6 +57,7 @@ class ModelConfig:
     pretrained_encoder_path: str | None = None
     fused_channels: tuple[int, ...] = (32, 24, 16, 16)
     mask_hidden_channels: int = 16
+    mask_activation: str = "softmax"
     heads: int = 2
     max_displacement: int = 4
     min_depth: float = 0.1
@@ -86,6 +89,10 @@ class ModelConfig:
         if not 0 < self.min_depth < self.max_depth:
             raise ValueError(
                 f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
+        if self.mask_activation not in ("sigmoid", "softmax"):
+            raise ValueError(
+                f"mask_activation must be 'sigmoid' or 'softmax', got {self.mask_activation!r}"
             )
         if self.heads < 1 or self.mask_hidden_channels < 1 or self.max_displacement < 0:
             raise ValueError("heads, mask_hidden_channels must be >= 1, max_displacement >= 0")

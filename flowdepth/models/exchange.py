@@ -77,8 +77,16 @@ class D2FFusion(nn.Module):
         return self.conv(torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0])
 
 
+MASK_ACTIVATIONS = ("sigmoid", "softmax")
+
+
 class DualHeadMaskNet(nn.Module):
     """One level of paper Eq. 2: ``M = σ(C3(ReLU(C3(Φ_en)) ⊕ up(M_prev)))`` (no ``up`` at level 1).
+
+    ``activation="softmax"`` replaces the K independent sigmoids by a softmax over the K heads,
+    so the masks of each pixel share one unit (a documented deviation: with sigmoids nothing
+    keeps the masks from all shrinking towards 0 together, which scales the cost volume
+    ``Σ_k M_k M̄_k Φ·Φ̄`` and Ψ to nothing; see docs/training.md).
 
     Forward:
         encoder_feature: (N, C_en, h, w); previous: (N, K, h/2, w/2) masks of the coarser level
@@ -88,9 +96,19 @@ class DualHeadMaskNet(nn.Module):
         (N, K, h, w) masks in (0, 1).
     """
 
-    def __init__(self, encoder_channels: int, hidden_channels: int, heads: int, first: bool):
+    def __init__(
+        self,
+        encoder_channels: int,
+        hidden_channels: int,
+        heads: int,
+        first: bool,
+        activation: str = "sigmoid",
+    ):
         super().__init__()
+        if activation not in MASK_ACTIVATIONS:
+            raise ValueError(f"activation must be one of {MASK_ACTIVATIONS}, got {activation!r}")
         self.first = first
+        self.activation = activation
         self.embed = nn.Conv2d(encoder_channels, hidden_channels, 3, 1, 1)
         self.head = nn.Conv2d(hidden_channels + (0 if first else heads), heads, 3, 1, 1)
         kaiming_init(self, "relu")
@@ -102,7 +120,8 @@ class DualHeadMaskNet(nn.Module):
                 raise ValueError("masks of the coarser level are required below level 1")
             up = F.interpolate(previous, size=x.shape[-2:], mode="bilinear", align_corners=False)
             x = torch.cat([x, up], dim=1)
-        return torch.sigmoid(self.head(x))
+        logits = self.head(x)
+        return torch.softmax(logits, dim=1) if self.activation == "softmax" else logits.sigmoid()
 
 
 def pixel_normalise(x: torch.Tensor) -> torch.Tensor:

@@ -50,6 +50,7 @@ class FlowBranch(nn.Module):
         dual_head: build the mask nets and use Ψ = M ⊗ Φ.
         heads: K, masks per level.
         mask_hidden_channels: width of the first 3x3 conv of each mask net.
+        mask_activation: ``"sigmoid"`` (paper Eq. 2) or ``"softmax"`` over the K heads.
         max_displacement: cost-volume range d (D = 2d + 1).
         normalise_fusion_inputs: D2F divides its inputs by their RMS (:class:`D2FFusion`).
         normalise_cost_features: correlate per-pixel normalised features
@@ -65,6 +66,7 @@ class FlowBranch(nn.Module):
         dual_head: bool,
         heads: int = 2,
         mask_hidden_channels: int = 16,
+        mask_activation: str = "softmax",
         max_displacement: int = 4,
         normalise_fusion_inputs: bool = True,
         normalise_cost_features: bool = True,
@@ -82,7 +84,7 @@ class FlowBranch(nn.Module):
         self.mask_nets = None
         if dual_head:
             self.mask_nets = nn.ModuleList(
-                DualHeadMaskNet(e, mask_hidden_channels, heads, first=level == 0)
+                DualHeadMaskNet(e, mask_hidden_channels, heads, level == 0, mask_activation)
                 for level, e in enumerate(ENCODER_CHANNELS)
             )
         feature_factor = heads if dual_head else 1

@@ -76,6 +76,7 @@ class FlowDepthNet(nn.Module):
             dual_head=cfg.dual_head,
             heads=cfg.heads,
             mask_hidden_channels=cfg.mask_hidden_channels,
+            mask_activation=cfg.mask_activation,
             max_displacement=cfg.max_displacement,
             normalise_fusion_inputs=cfg.d2f_input_norm,
             normalise_cost_features=cfg.cost_volume_norm,

@@ -69,6 +69,10 @@ class LossConfig:
     the network and the flow loss see it (the depth loss keeps the unshifted frames): flow the
     first frame's appearance cannot predict, so the flow branch has to match (0: off;
     docs/training.md).
+    ``flow_matching_weight``: in the flow stages, add this weight times the supervised
+    multi-scale EPE on pairs made from frame t and a random smooth flow of scale
+    ``flow_matching_motion`` px (:mod:`flowdepth.train.matching_pairs`; the flow is known
+    exactly, so no dataset ground truth is used; 0: off).
     """
 
     depth_weight: float = 1.0
@@ -81,6 +85,8 @@ class LossConfig:
     flow_supervision: str = "unsupervised"
     flow_photometric_upsample: int = 4
     flow_pair_shift: int = 0
+    flow_matching_weight: float = 0.1
+    flow_matching_motion: float = 6.0
 
 
 @dataclass
@@ -106,9 +112,10 @@ LR_SCALE_GROUPS = ("encoder", "depth", "flow", "f2d", "pose")
 # Stabilisers of training from scratch (docs/training.md): the depth decoder learns slower
 # than the encoder and pose net in stage 1 (its disparity otherwise saturates at "infinitely
 # far" before the pose net has learned the motion), and in stage 2 the parts stage 1
-# trained move slower than the new flow branch.
+# trained move slower than the new flow branch, which learns at 10x: at the paper's rate it
+# does not start reading its cost volumes within a few hundred steps.
 DEPTH_STAGE_LR_SCALES = {"depth": 0.2}
-FLOW_STAGE_LR_SCALES = {"encoder": 0.3, "depth": 0.3, "pose": 0.3}
+FLOW_STAGE_LR_SCALES = {"encoder": 0.3, "depth": 0.3, "pose": 0.3, "flow": 10.0}
 
 
 def paper_stages() -> list[StageConfig]:
@@ -144,6 +151,8 @@ class ModelOptions:
 
     ``d2f_input_norm``: D2F divides encoder and depth features by their per-sample RMS.
     ``cost_volume_norm``: the cost volumes correlate features scaled to unit RMS per pixel.
+    ``mask_activation``: the dual-head masks' ``"sigmoid"`` (paper Eq. 2) or a ``"softmax"``
+    over the heads.
     ``ema_window``: the EMA teacher averages this fraction of the steps taken so far
     (1.0: the mean-teacher ramp ``1 - 1/(n + 1)``), until ``TrainConfig.ema_decay`` caps it.
     ``min_depth`` / ``max_depth``: the range the sigmoid disparity maps to (monodepth2's
@@ -152,6 +161,7 @@ class ModelOptions:
 
     d2f_input_norm: bool = True
     cost_volume_norm: bool = True
+    mask_activation: str = "softmax"
     ema_window: float = 0.1
     min_depth: float = 0.1
     max_depth: float = 100.0
@@ -238,6 +248,11 @@ def validate(config: TrainConfig) -> None:
         )
     if not 0.0 < config.model.ema_window <= 1.0:
         raise ConfigError(f"model.ema_window must be in (0, 1], got {config.model.ema_window}")
+    if config.loss.flow_matching_weight < 0 or config.loss.flow_matching_motion <= 0:
+        raise ConfigError(
+            "loss.flow_matching_weight must be >= 0 and loss.flow_matching_motion > 0, got "
+            f"{config.loss.flow_matching_weight}, {config.loss.flow_matching_motion}"
+        )
     if config.loss.flow_pair_shift < 0:
         raise ConfigError(f"loss.flow_pair_shift must be >= 0, got {config.loss.flow_pair_shift}")
     if config.loss.flow_photometric_upsample < 1:

@@ -21,6 +21,7 @@ from flowdepth.models.pose import transformation_from_parameters
 from flowdepth_ops import backward_warp
 
 from .config import LossConfig
+from .matching_pairs import known_flow_pair
 
 
 class TrainingObjective(nn.Module):
@@ -120,6 +121,10 @@ class TrainingObjective(nn.Module):
             loss = loss + self.losses.flow_weight * flow
             terms["flow"] = flow.detach()
             terms.update({f"flow/{k}": v for k, v in flow_terms.items()})
+            if self.losses.flow_matching_weight > 0:
+                matching = self._matching_loss(image_t)
+                loss = loss + self.losses.flow_matching_weight * matching
+                terms["flow/matching_epe"] = matching.detach()
         terms["loss"] = loss.detach()
         return loss, terms
 
@@ -132,6 +137,14 @@ class TrainingObjective(nn.Module):
         shape = (frames.shape[0], 2, 1, 1)
         shift = torch.randint(-limit, limit + 1, shape)
         return shift.to(device=frames.device, dtype=frames.dtype)
+
+    def _matching_loss(self, image_t: torch.Tensor) -> torch.Tensor:
+        """Supervised multi-scale EPE on ``(J, image_t)`` pairs of known random flow
+        (:func:`~flowdepth.train.matching_pairs.known_flow_pair`)."""
+        first, flow, valid = known_flow_pair(image_t, self.losses.flow_matching_motion)
+        output = self.model(first, image_t, flow=True)
+        loss, _ = supervised_flow_loss(output.flow, flow, valid)
+        return loss
 
     def _flow_loss(
         self,

@@ -75,6 +75,7 @@ def build_networks(config: TrainConfig) -> tuple[nn.Module, nn.Module]:
         ema_window=config.model.ema_window,
         d2f_input_norm=config.model.d2f_input_norm,
         cost_volume_norm=config.model.cost_volume_norm,
+        mask_activation=config.model.mask_activation,
         min_depth=config.model.min_depth,
         max_depth=config.model.max_depth,
     )
