@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+MASK_ACTIVATIONS = ("sigmoid", "softmax")  # per head (paper Eq. 2), or over the K heads
+
 VARIANT_FLAGS = {
     #       shared, d2f,   f2d,   ema,   dual_head
     "I": (False, False, False, False, False),
@@ -90,9 +92,9 @@ class ModelConfig:
             raise ValueError(
                 f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
             )
-        if self.mask_activation not in ("sigmoid", "softmax"):
+        if self.mask_activation not in MASK_ACTIVATIONS:
             raise ValueError(
-                f"mask_activation must be 'sigmoid' or 'softmax', got {self.mask_activation!r}"
+                f"mask_activation must be one of {MASK_ACTIVATIONS}, got {self.mask_activation!r}"
             )
         if self.heads < 1 or self.mask_hidden_channels < 1 or self.max_displacement < 0:
             raise ValueError("heads, mask_hidden_channels must be >= 1, max_displacement >= 0")

@@ -23,6 +23,7 @@ from flowdepth_ops import (
     dual_head_product,
 )
 
+from .config import MASK_ACTIVATIONS
 from .layers import LEAKY_SLOPE, kaiming_init
 
 NORMALISE_EPS = 1e-6
@@ -75,9 +76,6 @@ class D2FFusion(nn.Module):
         if self.normalise_inputs:
             inputs = [rms_normalise(x) for x in inputs]
         return self.conv(torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0])
-
-
-MASK_ACTIVATIONS = ("sigmoid", "softmax")
 
 
 class DualHeadMaskNet(nn.Module):
