@@ -35,8 +35,8 @@ TORCH_LIBRARY(flowdepth_ops, m) {
       " -> (Tensor, Tensor, Tensor, Tensor)");
   m.def("backward_warp_forward(Tensor x, Tensor flow, str padding_mode) -> Tensor");
   m.def(
-      "backward_warp_backward(Tensor grad_output, Tensor x, Tensor flow, str padding_mode)"
-      " -> (Tensor, Tensor)");
+      "backward_warp_backward(Tensor grad_output, Tensor x, Tensor flow, str padding_mode,"
+      " bool[2] needs) -> (Tensor, Tensor)");
   m.def("backward_warp_mask(Tensor flow) -> Tensor");
   m.def("dual_head_product_forward(Tensor features, Tensor masks) -> Tensor");
   m.def(

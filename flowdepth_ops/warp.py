@@ -6,7 +6,7 @@ import torch
 
 from . import _checks, _dispatch, _extension
 from ._autocast import float32_under_autocast
-from ._autograd import check_fake_4d, fake_like, register_autograd
+from ._autograd import check_fake_4d, register_autograd
 from .correlation import _correlation_cpp, check_correlation_args
 
 PADDING_MODES = ("zeros", "border")
@@ -122,9 +122,11 @@ def _register_cpp_op() -> None:
         return x.new_empty(x.shape)
 
     @torch.library.register_fake("flowdepth_ops::backward_warp_backward")
-    def _(grad_output, x, flow, padding_mode):
+    def _(grad_output, x, flow, padding_mode, needs):
         check_fake_4d(grad_output=grad_output, x=x, flow=flow)
-        return fake_like(x, flow)
+        return tuple(
+            t.new_empty(t.shape if need else (0,)) for t, need in zip((x, flow), needs, strict=True)
+        )
 
     @torch.library.register_fake("flowdepth_ops::backward_warp_mask")
     def _(flow):
@@ -132,8 +134,8 @@ def _register_cpp_op() -> None:
         return flow.new_empty((flow.shape[0], 1, flow.shape[2], flow.shape[3]))
 
     def backward(grad, tensors, args, needs):
-        # one fused pass computes both gradients (grad_x is a scatter, grad_flow its gather)
-        return torch.ops.flowdepth_ops.backward_warp_backward(grad, *tensors, *args)
+        # one pass computes what `needs` asks for (grad_x is a scatter, grad_flow its gather)
+        return torch.ops.flowdepth_ops.backward_warp_backward(grad, *tensors, *args, list(needs))
 
     register_autograd("flowdepth_ops::backward_warp_forward", backward, num_tensors=2)
     _dispatch.CPP.register("backward_warp", _backward_warp_cpp)

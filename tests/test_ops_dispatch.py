@@ -212,9 +212,10 @@ def test_opcheck_backward_ops(layout):
     flow, masks = make((2, 2, 5, 6), layout=layout, seed=2), make_masks((2, 2, 5, 6), layout=layout)
     ops = torch.ops.flowdepth_ops
     torch.library.opcheck(ops.correlation_backward, (make((2, 25, 5, 6), seed=3), f1, f2, 2, 1))
-    torch.library.opcheck(
-        ops.backward_warp_backward, (make((2, 3, 5, 6), seed=4), f1, flow, "border")
-    )
+    for needs in ([True, True], [True, False], [False, True]):
+        torch.library.opcheck(
+            ops.backward_warp_backward, (make((2, 3, 5, 6), seed=4), f1, flow, "border", needs)
+        )
     torch.library.opcheck(ops.dual_head_product_backward, (make((2, 6, 5, 6), seed=5), f1, masks))
     grad, masks2 = make((2, 25, 5, 6), seed=6), make_masks((2, 2, 5, 6), layout=layout, seed=7)
     for feature_cost in (f1.new_empty(0), ops.correlation_forward(f1, f2, 2, 1)):

@@ -201,7 +201,8 @@ CPP_CASES = {
         "padding_mode must be",
     ),
     "warp grad shape": (
-        "ops.backward_warp_backward(t(1, 1, 3, 4), t(1, 2, 3, 4), t(1, 2, 3, 4), 'zeros')",
+        "ops.backward_warp_backward(t(1, 1, 3, 4), t(1, 2, 3, 4), t(1, 2, 3, 4), 'zeros',"
+        " [True, True])",
         "ValueError",
         "grad_output must have the shape of x",
     ),

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-from ops_samples import CPP_BUILT, assert_matches_reference, make, use_backend
+from ops_samples import CPP_BUILT, assert_matches_reference, make, require_cpp, use_backend
 
 import flowdepth_ops
 from flowdepth.data import flow_io, png
@@ -205,3 +205,24 @@ def test_cpp_point_exactly_one_pixel_outside_reads_no_tap():
         out = flowdepth_ops.backward_warp(x, flow, "zeros")
     assert out[0, 0, 2, 1].item() == 0.0 and out[0, 0, 1, 3].item() == 0.0
     assert out[0, 0, 2, 2].item() == 1.0  # an ordinary inside point next to them
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_cpp_backward_computes_only_the_gradients_asked_for(padding_mode):
+    """An image warped by a trained flow needs no grad_x, a warp by a detached flow no
+    grad_flow: the C++ backward returns that gradient empty, the other one bitwise equal to
+    the one both-gradient call gives (19 channels: several channel blocks)."""
+    require_cpp()
+    ops = torch.ops.flowdepth_ops
+    x, flow = make((2, 19, 7, 9), seed=8), make((2, 2, 7, 9), seed=9, scale=3.0)
+    grad = make((2, 19, 7, 9), seed=10)
+    both = ops.backward_warp_backward(grad, x, flow, padding_mode, [True, True])
+    only_x = ops.backward_warp_backward(grad, x, flow, padding_mode, [True, False])
+    only_flow = ops.backward_warp_backward(grad, x, flow, padding_mode, [False, True])
+    assert torch.equal(only_x[0], both[0]) and only_x[1].numel() == 0
+    assert torch.equal(only_flow[1], both[1]) and only_flow[0].numel() == 0
+    with use_backend("cpp"):
+        image = x.requires_grad_(False)
+        trained = flow.clone().requires_grad_(True)
+        (grad * flowdepth_ops.backward_warp(image, trained, padding_mode)).sum().backward()
+    assert torch.equal(trained.grad, both[1])

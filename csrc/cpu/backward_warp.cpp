@@ -14,6 +14,7 @@
 // are summed over blocks in block order, so results never depend on the thread count.
 #include <torch/library.h>
 
+#include <array>
 #include <cmath>
 #include <limits>
 #include <memory>
@@ -152,8 +153,10 @@ constexpr int64_t kChannelBlock = 8;
 // Gradients: the taps of the whole batch first, then one task per (b, block of kChannelBlock
 // channels) visiting every pixel in a fixed order: it alone scatters into its grad_x planes
 // (race-free, deterministic) and gathers its channels' part of grad_flow, which a last pass
-// sums over blocks in block order.
-template <typename scalar_t>
+// sums over blocks in block order. kWantX / kWantFlow drop the half nobody asked for (an image
+// warped by a trained flow needs no grad_x, a warp by a detached flow no grad_flow); the pass
+// that remains is the same code, so its values do not depend on the other.
+template <typename scalar_t, bool kWantX, bool kWantFlow>
 void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_t* flow,
                           scalar_t* grad_x, scalar_t* grad_flow, scalar_t* partial, int64_t B,
                           int64_t C, int64_t H, int64_t W, bool border) {
@@ -177,9 +180,13 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
       const int64_t b = task / blocks, block = task % blocks;
       const int64_t c_begin = block * kChannelBlock;
       const int64_t c_end = std::min(C, c_begin + kChannelBlock);
-      std::fill(grad_x + (b * C + c_begin) * plane, grad_x + (b * C + c_end) * plane, scalar_t(0));
-      scalar_t* out_u =
-          blocks == 1 ? grad_flow + b * 2 * plane : partial + (block * B + b) * 2 * plane;
+      if constexpr (kWantX) {
+        std::fill(grad_x + (b * C + c_begin) * plane, grad_x + (b * C + c_end) * plane,
+                  scalar_t(0));
+      }
+      scalar_t* out_u = !kWantFlow    ? nullptr
+                        : blocks == 1 ? grad_flow + b * 2 * plane
+                                      : partial + (block * B + b) * 2 * plane;
       for (int64_t y = 0; y < H; ++y) {
         const Tap<scalar_t>* trow = taps.get() + b * plane + y * W;
         std::fill(acc_u.begin(), acc_u.end(), scalar_t(0));
@@ -187,7 +194,7 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
         for (int64_t c = c_begin; c < c_end; ++c) {
           const scalar_t* src = x + (b * C + c) * plane;
           const scalar_t* g = grad + (b * C + c) * plane + y * W;
-          scalar_t* dst = grad_x + (b * C + c) * plane;
+          scalar_t* dst = kWantX ? grad_x + (b * C + c) * plane : nullptr;
           for (int64_t xi = 0; xi < W; ++xi) {
             const auto& t = trow[xi];
             const uint32_t inside = t.flags & kAllInside;
@@ -196,26 +203,31 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
             const scalar_t gv = g[xi];
             scalar_t s[4];
             if (inside == kAllInside) {
+              if constexpr (kWantX) {
+                scalar_t* d = dst + t.base;
+                d[0] += wy0 * wx0 * gv;
+                d[1] += wy0 * fx * gv;
+                d[W] += fy * wx0 * gv;
+                d[W + 1] += fy * fx * gv;
+              }
               const scalar_t* p = src + t.base;
-              scalar_t* d = dst + t.base;
               s[0] = p[0], s[1] = p[1], s[2] = p[W], s[3] = p[W + 1];
-              d[0] += wy0 * wx0 * gv;
-              d[1] += wy0 * fx * gv;
-              d[W] += fy * wx0 * gv;
-              d[W + 1] += fy * fx * gv;
             } else {
               const int64_t offset[4] = {0, 1, W, W + 1};
               const scalar_t w[4] = {wy0 * wx0, wy0 * fx, fy * wx0, fy * fx};
               for (int k = 0; k < 4; ++k) {
                 const bool in = inside >> k & 1;
                 s[k] = in ? src[t.base + offset[k]] : scalar_t(0);
-                if (in) dst[t.base + offset[k]] += w[k] * gv;
+                if (kWantX && in) dst[t.base + offset[k]] += w[k] * gv;
               }
             }
-            acc_u[xi] += gv * (wy0 * (s[1] - s[0]) + fy * (s[3] - s[2]));
-            acc_v[xi] += gv * (wx0 * (s[2] - s[0]) + fx * (s[3] - s[1]));
+            if constexpr (kWantFlow) {
+              acc_u[xi] += gv * (wy0 * (s[1] - s[0]) + fy * (s[3] - s[2]));
+              acc_v[xi] += gv * (wx0 * (s[2] - s[0]) + fx * (s[3] - s[1]));
+            }
           }
         }
+        if constexpr (!kWantFlow) continue;
         scalar_t* du = out_u + y * W;
         for (int64_t xi = 0; xi < W; ++xi) {
           const uint32_t flags = trow[xi].flags;
@@ -225,7 +237,7 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
       }
     }
   });
-  if (blocks == 1) return;
+  if (!kWantFlow || blocks == 1) return;
   at::parallel_for(0, B * 2 * H, row_grain(blocks * W), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       scalar_t* dst = grad_flow + row * W;
@@ -256,31 +268,45 @@ at::Tensor backward_warp_forward_cpu(const at::Tensor& x, const at::Tensor& flow
   return out;
 }
 
+// The kernel instance that computes exactly the gradients in `needs`.
+template <typename scalar_t>
+auto warp_backward_for(bool need_x, bool need_flow) {
+  if (need_x && need_flow) return &warp_backward_kernel<scalar_t, true, true>;
+  if (need_x) return &warp_backward_kernel<scalar_t, true, false>;
+  return &warp_backward_kernel<scalar_t, false, true>;
+}
+
+// needs = (grad_x wanted, grad_flow wanted); an unwanted gradient comes back empty (numel 0).
 std::tuple<at::Tensor, at::Tensor> backward_warp_backward_cpu(const at::Tensor& grad_output,
                                                               const at::Tensor& x,
                                                               const at::Tensor& flow,
-                                                              c10::string_view padding_mode) {
+                                                              c10::string_view padding_mode,
+                                                              std::array<bool, 2> needs) {
   check_warp_args(x, flow);
   check_nchw(grad_output, "grad_output");
   check_same_dtype(grad_output, "grad_output", x, "x");
   check_same_shape(grad_output, "grad_output", x, "x");
   const bool border =
       parse_padding_mode(std::string_view(padding_mode.data(), padding_mode.size()));
+  const bool need_x = needs[0], need_flow = needs[1];
   const auto go = grad_output.contiguous();
   const auto xc = x.contiguous();
   const auto fc = flow.contiguous();
-  // Every element of both is written by the kernel.
-  auto grad_x = at::empty(xc.sizes(), xc.options());
-  auto grad_flow = at::empty(fc.sizes(), fc.options());
-  if (fc.numel() == 0 || x.size(1) == 0) return {grad_x, grad_flow.zero_()};
+  // Every element of a wanted gradient is written by the kernel.
+  auto grad_x = need_x ? at::empty(xc.sizes(), xc.options()) : at::empty({0}, xc.options());
+  auto grad_flow = need_flow ? at::empty(fc.sizes(), fc.options()) : at::empty({0}, fc.options());
+  if (!need_x && !need_flow) return {grad_x, grad_flow};
+  if (fc.numel() == 0 || x.size(1) == 0) return {grad_x.zero_(), grad_flow.zero_()};
   const int64_t blocks = (x.size(1) + kChannelBlock - 1) / kChannelBlock;
-  auto partial =
-      at::empty({blocks > 1 ? blocks : 0, fc.size(0), 2, fc.size(2), fc.size(3)}, fc.options());
+  auto partial = at::empty(
+      {need_flow && blocks > 1 ? blocks : 0, fc.size(0), 2, fc.size(2), fc.size(3)}, fc.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "backward_warp_backward_cpu", [&] {
-    warp_backward_kernel<scalar_t>(
-        go.const_data_ptr<scalar_t>(), xc.const_data_ptr<scalar_t>(), fc.const_data_ptr<scalar_t>(),
-        grad_x.mutable_data_ptr<scalar_t>(), grad_flow.mutable_data_ptr<scalar_t>(),
-        partial.mutable_data_ptr<scalar_t>(), x.size(0), x.size(1), x.size(2), x.size(3), border);
+    const auto kernel = warp_backward_for<scalar_t>(need_x, need_flow);
+    kernel(go.const_data_ptr<scalar_t>(), xc.const_data_ptr<scalar_t>(),
+           fc.const_data_ptr<scalar_t>(), need_x ? grad_x.mutable_data_ptr<scalar_t>() : nullptr,
+           need_flow ? grad_flow.mutable_data_ptr<scalar_t>() : nullptr,
+           partial.mutable_data_ptr<scalar_t>(), x.size(0), x.size(1), x.size(2), x.size(3),
+           border);
   });
   return {grad_x, grad_flow};
 }
