@@ -1,10 +1,13 @@
-"""Backend selection: each backend declares what it supports and why it cannot run.
+"""Backend selection: a device -> backend-order table and one registry per backend.
 
-Auto order: CPU tensors -> ``cpp`` then ``reference``; CUDA tensors -> ``triton`` then
-``reference``; any other device -> ``reference``. ``FLOWDEPTH_OPS_BACKEND=reference|cpp|triton``
-forces one backend (read on every call); a forced backend that cannot take the inputs raises
-instead of falling back. When the C++ extension is missing the reference runs, with one warning
-(with ``FLOWDEPTH_REQUIRE_CPP=1`` importing flowdepth_ops fails instead, see ``_extension``).
+Auto order (``AUTO_ORDER``): CPU tensors -> ``cpp`` then ``reference``; CUDA tensors ->
+``triton`` then ``reference``; any other device -> ``reference``. Each op module registers its
+implementations with the backends (``CPP.register("correlation", fn, dtypes)``); the Triton
+package registers its own when it is first imported. ``FLOWDEPTH_OPS_BACKEND=reference|cpp|
+triton`` forces one backend (read on every call); a forced backend that cannot take the inputs
+raises instead of falling back. When the C++ extension is missing the reference runs, with one
+warning (with ``FLOWDEPTH_REQUIRE_CPP=1`` importing flowdepth_ops fails instead, see
+``_extension``).
 
 The Triton backend (``flowdepth_ops.triton``) is imported only when a CUDA tensor arrives or
 it is forced, so CPU-only paths never touch triton.
@@ -21,10 +24,17 @@ from types import ModuleType
 import torch
 
 from . import _extension
-from . import reference as _reference
 
 ENV_VAR = "FLOWDEPTH_OPS_BACKEND"
 FLOAT_DTYPES = frozenset({torch.float16, torch.bfloat16, torch.float32, torch.float64})
+# What the C++ kernels are compiled for (AT_DISPATCH_FLOATING_TYPES); correlation adds bfloat16.
+CPP_DTYPES = frozenset({torch.float32, torch.float64})
+# Backends tried in order for tensors on each device; devices not listed get the reference.
+AUTO_ORDER: dict[str, tuple[str, ...]] = {
+    "cpu": ("cpp", "reference"),
+    "cuda": ("triton", "reference"),
+}
+OTHER_DEVICES_ORDER = ("reference",)
 
 
 @dataclass(frozen=True)
@@ -35,24 +45,41 @@ class Reason:
     error: type[Exception] = RuntimeError
 
 
+@dataclass(frozen=True)
+class Implementation:
+    function: Callable
+    dtypes: frozenset[torch.dtype]
+
+
+@dataclass
 class Backend:
-    """A set of op implementations with the devices and dtypes they accept."""
+    """One backend: where it runs, whether it can run here, and the ops registered with it.
 
-    name: str = ""
-    dtypes: frozenset[torch.dtype] = FLOAT_DTYPES
+    ``devices`` and ``availability`` are functions (the Triton backend's answers depend on the
+    environment and on importing its package); ``load`` imports whatever registers the
+    backend's ops, before the first lookup.
+    """
 
-    def availability(self) -> tuple[bool, str]:
-        return True, "always available"
+    name: str
+    devices: Callable[[], frozenset[str]]
+    availability: Callable[[], tuple[bool, str]] = lambda: (True, "always available")
+    load: Callable[[], object] = lambda: None
+    implementations: dict[str, Implementation] = field(default_factory=dict)
 
-    def dtypes_for(self, op: str) -> frozenset[torch.dtype]:
-        """The dtypes this backend runs ``op`` in."""
-        return self.dtypes
-
-    def devices(self) -> frozenset[str]:
-        raise NotImplementedError
+    def register(
+        self, op: str, function: Callable, dtypes: frozenset[torch.dtype] = FLOAT_DTYPES
+    ) -> None:
+        """Run ``op`` with ``function`` on this backend for inputs of ``dtypes``."""
+        self.implementations[op] = Implementation(function, frozenset(dtypes))
 
     def implementation(self, op: str) -> Callable | None:
-        raise NotImplementedError
+        entry = self._entry(op)
+        return None if entry is None else entry.function
+
+    def dtypes_for(self, op: str) -> frozenset[torch.dtype]:
+        """The dtypes this backend runs ``op`` in (empty when it has no implementation)."""
+        entry = self._entry(op)
+        return frozenset() if entry is None else entry.dtypes
 
     def not_supported_reasons(self, op: str, tensors: tuple[torch.Tensor, ...]) -> list[Reason]:
         """Every reason this backend cannot run ``op`` on ``tensors`` (empty: it can)."""
@@ -60,129 +87,69 @@ class Backend:
         if not available:
             return [Reason(f"{self.name}: not available: {why}")]
         reasons = []
-        device = tensors[0].device.type
-        if device not in self.devices():
-            reasons.append(
-                Reason(
-                    f"{self.name}: device {device!r} not in {sorted(self.devices())}", ValueError
-                )
-            )
-        dtype = tensors[0].dtype
-        dtypes = self.dtypes_for(op)
-        if dtype not in dtypes:
-            names = sorted(str(d).removeprefix("torch.") for d in dtypes)
-            reasons.append(
-                Reason(f"{self.name}: dtype {dtype} not supported (only {names})", TypeError)
-            )
-        if self.implementation(op) is None:
-            reasons.append(Reason(f"{self.name}: has no implementation of {op}"))
+        device, devices = tensors[0].device.type, self.devices()
+        if device not in devices:
+            message = f"{self.name}: device {device!r} not in {sorted(devices)}"
+            reasons.append(Reason(message, ValueError))
+        entry = self._entry(op)
+        if entry is None:
+            return [*reasons, Reason(f"{self.name}: has no implementation of {op}")]
+        if tensors[0].dtype not in entry.dtypes:
+            names = sorted(str(d).removeprefix("torch.") for d in entry.dtypes)
+            message = f"{self.name}: dtype {tensors[0].dtype} not supported (only {names})"
+            reasons.append(Reason(message, TypeError))
         return reasons
 
-
-class ReferenceBackend(Backend):
-    name = "reference"
-
-    def devices(self) -> frozenset[str]:
-        return frozenset({"cpu", "cuda", "mps", "meta", "xpu"})
-
-    def implementation(self, op: str) -> Callable | None:
-        return getattr(_reference, op, None)
-
-
-@dataclass
-class CppBackend(Backend):
-    """The C++/OpenMP CPU kernels; op modules register their entry points here."""
-
-    name: str = "cpp"
-    dtypes: frozenset[torch.dtype] = frozenset({torch.float32, torch.float64})
-    # Ops that also take other dtypes (correlation: bfloat16 with float32 accumulation).
-    extra_dtypes: dict[str, frozenset[torch.dtype]] = field(
-        default_factory=lambda: {"correlation": frozenset({torch.bfloat16})}
-    )
-    implementations: dict[str, Callable] = field(default_factory=dict)
-
-    def dtypes_for(self, op: str) -> frozenset[torch.dtype]:
-        return self.dtypes | self.extra_dtypes.get(op, frozenset())
-
-    def availability(self) -> tuple[bool, str]:
-        return _extension.LOADED, _extension.STATUS
-
-    def devices(self) -> frozenset[str]:
-        return frozenset({"cpu"})
-
-    def register(self, op: str, function: Callable) -> None:
-        self.implementations[op] = function
-
-    def implementation(self, op: str) -> Callable | None:
+    def _entry(self, op: str) -> Implementation | None:
+        self.load()
         return self.implementations.get(op)
 
 
-class TritonBackend(Backend):
-    name = "triton"
-    dtypes = frozenset({torch.float16, torch.bfloat16, torch.float32, torch.float64})
+class _TritonPackage:
+    """Imports ``flowdepth_ops.triton`` (which registers its ops) once, on demand."""
 
     def __init__(self) -> None:
-        self._module: ModuleType | None = None
-        self._import_error = ""
+        self.module: ModuleType | None = None
+        self.import_error = ""
 
-    def _load(self) -> ModuleType | None:
-        if self._module is None and not self._import_error:
+    def load(self) -> ModuleType | None:
+        if self.module is None and not self.import_error:
             # A plain import statement (not importlib): torch.compile(fullgraph=True) traces
             # it when the first call happens inside a compiled region. Importing
             # flowdepth_ops.triton is cheap and does not import triton itself.
             try:
                 import flowdepth_ops.triton as triton_backend
 
-                self._module = triton_backend
+                self.module = triton_backend
             except ImportError as error:
-                self._import_error = f"flowdepth_ops.triton is not importable ({error})"
-        return self._module
+                self.import_error = f"flowdepth_ops.triton is not importable ({error})"
+        return self.module
 
     def availability(self) -> tuple[bool, str]:
-        module = self._load()
-        if module is None:
-            return False, self._import_error
-        return module.is_available()
+        module = self.load()
+        return (False, self.import_error) if module is None else module.is_available()
 
     def devices(self) -> frozenset[str]:
-        interpreting = os.environ.get("TRITON_INTERPRET", "0").lower() not in (
-            "",
-            "0",
-            "false",
-            "off",
-        )
+        module = self.load()
+        interpreting = module is not None and module.interpreting()
         return frozenset({"cuda", "cpu"}) if interpreting else frozenset({"cuda"})
 
-    def implementation(self, op: str) -> Callable | None:
-        module = self._load()
-        return None if module is None else getattr(module, op, None)
 
-
-REFERENCE = ReferenceBackend()
-CPP = CppBackend()
-TRITON = TritonBackend()
+_triton_package = _TritonPackage()
+REFERENCE = Backend("reference", devices=lambda: frozenset({"cpu", "cuda", "mps", "meta", "xpu"}))
+CPP = Backend(
+    "cpp",
+    devices=lambda: frozenset({"cpu"}),
+    availability=lambda: (_extension.LOADED, _extension.STATUS),
+)
+TRITON = Backend(
+    "triton",
+    devices=_triton_package.devices,
+    availability=_triton_package.availability,
+    load=_triton_package.load,
+)
 BACKENDS: dict[str, Backend] = {"cpp": CPP, "triton": TRITON, "reference": REFERENCE}
 _warned_missing_extension = False
-
-
-def _auto_order(device: str) -> tuple[Backend, ...]:
-    if device == "cpu":
-        return (CPP, REFERENCE)
-    if device == "cuda":
-        return (TRITON, REFERENCE)
-    return (REFERENCE,)
-
-
-def _warn_missing_extension() -> None:
-    global _warned_missing_extension
-    if _warned_missing_extension or torch.compiler.is_compiling():
-        return
-    _warned_missing_extension = True
-    warnings.warn(
-        f"flowdepth_ops is using the slow pure-torch reference: {_extension.STATUS}",
-        RuntimeWarning,
-        stacklevel=4,
-    )
 
 
 def forced_backend() -> str | None:
@@ -199,14 +166,10 @@ def select(op: str, *tensors: torch.Tensor) -> Callable:
     """The implementation of ``op`` that runs ``tensors`` (already validated by the op)."""
     forced = forced_backend()
     if forced is not None:
-        reasons = BACKENDS[forced].not_supported_reasons(op, tensors)
-        if reasons:
-            error = reasons[0].error if len({r.error for r in reasons}) == 1 else RuntimeError
-            lines = "; ".join(r.message for r in reasons)
-            raise error(f"{ENV_VAR}={forced} cannot run {op}: {lines}")
-        return BACKENDS[forced].implementation(op)
+        return _forced_implementation(BACKENDS[forced], op, tensors)
     all_reasons: list[Reason] = []
-    for backend in _auto_order(tensors[0].device.type):
+    for name in AUTO_ORDER.get(tensors[0].device.type, OTHER_DEVICES_ORDER):
+        backend = BACKENDS[name]
         reasons = backend.not_supported_reasons(op, tensors)
         if not reasons:
             return backend.implementation(op)
@@ -225,3 +188,24 @@ def available_backends() -> dict[str, tuple[bool, str]]:
     the backend could run (a CUDA device, or ``TRITON_INTERPRET=1``), to check it imports.
     """
     return {name: backend.availability() for name, backend in BACKENDS.items()}
+
+
+def _forced_implementation(backend: Backend, op: str, tensors: tuple) -> Callable:
+    reasons = backend.not_supported_reasons(op, tensors)
+    if reasons:
+        error = reasons[0].error if len({r.error for r in reasons}) == 1 else RuntimeError
+        lines = "; ".join(r.message for r in reasons)
+        raise error(f"{ENV_VAR}={backend.name} cannot run {op}: {lines}")
+    return backend.implementation(op)
+
+
+def _warn_missing_extension() -> None:
+    global _warned_missing_extension
+    if _warned_missing_extension or torch.compiler.is_compiling():
+        return
+    _warned_missing_extension = True
+    warnings.warn(
+        f"flowdepth_ops is using the slow pure-torch reference: {_extension.STATUS}",
+        RuntimeWarning,
+        stacklevel=4,
+    )

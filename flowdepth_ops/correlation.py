@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from . import _checks, _dispatch, _extension
+from . import _checks, _dispatch, _extension, reference
 from ._autocast import float32_under_autocast
 from ._autograd import check_fake_4d, fake_like, register_autograd
 
@@ -77,8 +77,10 @@ def _register_cpp_op() -> None:
         return torch.ops.flowdepth_ops.correlation_backward(grad, *tensors, *args)
 
     register_autograd("flowdepth_ops::correlation_forward", backward, num_tensors=2)
-    _dispatch.CPP.register("correlation", _correlation_cpp)
+    # bfloat16 inputs are summed in float32 (correlation_kernels.inc)
+    _dispatch.CPP.register("correlation", _correlation_cpp, _dispatch.CPP_DTYPES | {torch.bfloat16})
 
 
+_dispatch.REFERENCE.register("correlation", reference.correlation)
 if _extension.LOADED:
     _register_cpp_op()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from . import _checks, _dispatch, _extension
+from . import _checks, _dispatch, _extension, reference
 from ._autocast import float32_under_autocast
 from ._autograd import check_fake_4d, fake_like, register_autograd
 from .correlation import check_correlation_args
@@ -101,8 +101,10 @@ def _register_cpp_op() -> None:
 
     register_autograd("flowdepth_ops::dual_head_product_forward", backward, num_tensors=2)
     _register_fused_correlation()
-    _dispatch.CPP.register("dual_head_product", _dual_head_product_cpp)
-    _dispatch.CPP.register("dual_head_correlation", _dual_head_correlation_cpp)
+    _dispatch.CPP.register("dual_head_product", _dual_head_product_cpp, _dispatch.CPP_DTYPES)
+    _dispatch.CPP.register(
+        "dual_head_correlation", _dual_head_correlation_cpp, _dispatch.CPP_DTYPES
+    )
 
 
 def _register_fused_correlation() -> None:
@@ -133,5 +135,7 @@ def _register_fused_correlation() -> None:
     )
 
 
+_dispatch.REFERENCE.register("dual_head_product", reference.dual_head_product)
+_dispatch.REFERENCE.register("dual_head_correlation", reference.dual_head_correlation)
 if _extension.LOADED:
     _register_cpp_op()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from . import _checks, _dispatch, _extension
+from . import _checks, _dispatch, _extension, reference
 from ._autocast import float32_under_autocast
 from ._autograd import check_fake_4d, register_autograd
 from .correlation import _correlation_cpp, check_correlation_args
@@ -138,10 +138,13 @@ def _register_cpp_op() -> None:
         return torch.ops.flowdepth_ops.backward_warp_backward(grad, *tensors, *args, list(needs))
 
     register_autograd("flowdepth_ops::backward_warp_forward", backward, num_tensors=2)
-    _dispatch.CPP.register("backward_warp", _backward_warp_cpp)
-    _dispatch.CPP.register("backward_warp_mask", _backward_warp_mask_cpp)
-    _dispatch.CPP.register("warp_correlation", _warp_correlation_cpp)
+    _dispatch.CPP.register("backward_warp", _backward_warp_cpp, _dispatch.CPP_DTYPES)
+    _dispatch.CPP.register("backward_warp_mask", _backward_warp_mask_cpp, _dispatch.CPP_DTYPES)
+    _dispatch.CPP.register("warp_correlation", _warp_correlation_cpp, _dispatch.CPP_DTYPES)
 
 
+_dispatch.REFERENCE.register("backward_warp", reference.backward_warp)
+_dispatch.REFERENCE.register("backward_warp_mask", reference.backward_warp_mask)
+_dispatch.REFERENCE.register("warp_correlation", reference.warp_correlation)
 if _extension.LOADED:
     _register_cpp_op()

@@ -125,6 +125,22 @@ def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tens
     return impl(features, masks)
 
 
+def _register_with_the_dispatcher() -> None:
+    from .._dispatch import TRITON
+
+    for op in (
+        correlation,
+        dual_head_correlation,
+        backward_warp,
+        backward_warp_mask,
+        warp_correlation,
+        dual_head_product,
+    ):
+        TRITON.register(op.__name__, op)
+
+
+_register_with_the_dispatcher()
+
 __all__ = [
     "backward_warp",
     "backward_warp_mask",
