@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from ops_samples import BACKENDS_ON_CPU, require_cpp, use_backend
+from ops_samples import BACKENDS_ON_CPU, require_cpp
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -21,13 +21,13 @@ def shared_data() -> Path:
 
 
 @pytest.fixture(params=BACKENDS_ON_CPU)
-def backend(request):
+def backend(request, monkeypatch):
     """Each CPU backend of flowdepth_ops in turn, forced for the test (cpp skips when not built,
     and fails instead under FLOWDEPTH_REQUIRE_CPP=1)."""
     if request.param == "cpp":
         require_cpp()
-    with use_backend(request.param):
-        yield request.param
+    monkeypatch.setenv("FLOWDEPTH_OPS_BACKEND", request.param)
+    return request.param
 
 
 @pytest.fixture(scope="module")

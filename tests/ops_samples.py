@@ -55,16 +55,12 @@ def run_python(
 
 @contextlib.contextmanager
 def use_backend(name: str) -> Iterator[None]:
-    """Forces ``FLOWDEPTH_OPS_BACKEND=name`` inside the block."""
-    previous = os.environ.get("FLOWDEPTH_OPS_BACKEND")
-    os.environ["FLOWDEPTH_OPS_BACKEND"] = name
-    try:
+    """Forces ``FLOWDEPTH_OPS_BACKEND=name`` inside the block (``monkeypatch.setenv``, undone
+    on exit); a test that forces one backend throughout takes the ``backend`` fixture or sets
+    it on its own ``monkeypatch``."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("FLOWDEPTH_OPS_BACKEND", name)
         yield
-    finally:
-        if previous is None:
-            del os.environ["FLOWDEPTH_OPS_BACKEND"]
-        else:
-            os.environ["FLOWDEPTH_OPS_BACKEND"] = previous
 
 
 def make(

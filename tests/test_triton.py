@@ -1,10 +1,13 @@
-"""Triton backend against the reference oracle: forward values and gradients of every op.
+"""Triton backend: the op contract (``ops_contract.OpContract``) and what only Triton has.
 
 Without CUDA the kernels run on CPU tensors in triton's interpreter. ``TRITON_INTERPRET=1`` must
 be in the environment when triton itself is first imported (its ``tl`` helpers are built then),
 so this module sets it around that import at collection time, and again while its own tests run;
-other modules never see it. A launch takes a fraction of a second there, so the shapes are tiny. With CUDA the same tests run on the GPU, plus the ``gpu``-marked ones
-(float16/bfloat16, ``torch.compile`` with inductor, bitwise determinism).
+other modules never see it. A launch takes a fraction of a second there, so the shapes are
+tiny. Triton's own cases: its ``torch.library`` ops under opcheck, the warp backward's skipped
+passes, half precision, lazy imports and availability reasons. With CUDA the same tests run on
+the GPU, plus the ``gpu``-marked ones (float16/bfloat16, ``torch.compile`` with inductor,
+bitwise determinism).
 """
 
 from __future__ import annotations
@@ -16,8 +19,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from ops_contract import OpContract
 
-from flowdepth_ops import reference
+from flowdepth_ops import _dispatch, reference
 
 CUDA = torch.cuda.is_available()
 
@@ -25,15 +29,9 @@ CUDA = torch.cuda.is_available()
 def _import_triton():
     if CUDA or "triton" in sys.modules:
         return pytest.importorskip("triton", reason="triton is not installed")
-    previous = os.environ.get("TRITON_INTERPRET")
-    os.environ["TRITON_INTERPRET"] = "1"
-    try:
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("TRITON_INTERPRET", "1")
         return pytest.importorskip("triton", reason="triton is not installed")
-    finally:
-        if previous is None:
-            del os.environ["TRITON_INTERPRET"]
-        else:
-            os.environ["TRITON_INTERPRET"] = previous
 
 
 triton = _import_triton()
@@ -67,158 +65,11 @@ def _randn(*shape, dtype=torch.float32, scale=1.0):
     return (torch.randn(*shape, dtype=dtype) * scale).to(DEVICE).requires_grad_()
 
 
-def _check(fast_fn, reference_fn, inputs, atol=1e-5, rtol=1e-4):
-    """Forward of both functions and the gradients of a random cotangent must agree."""
-    fast = fast_fn(*inputs)
-    expected = reference_fn(*inputs)
-    assert fast.shape == expected.shape and fast.dtype == expected.dtype
-    torch.testing.assert_close(fast, expected, atol=atol, rtol=rtol)
-    differentiable = [t for t in inputs if isinstance(t, torch.Tensor) and t.requires_grad]
-    if not differentiable or not expected.requires_grad:
-        return
-    cotangent = torch.randn_like(expected)
-    fast_grads = torch.autograd.grad(fast, differentiable, cotangent)
-    expected_grads = torch.autograd.grad(expected, differentiable, cotangent)
-    for got, want in zip(fast_grads, expected_grads, strict=True):
-        torch.testing.assert_close(got, want, atol=atol, rtol=rtol)
+class TestTritonBackend(OpContract):
+    """The op contract through the public ops with ``FLOWDEPTH_OPS_BACKEND=triton``."""
 
-
-# (B, C, H, W, max_displacement, dilation_patch): odd sizes; a reach larger than the image so
-# whole displacement planes are masked; max_displacement 0 (the F2D form).
-CORRELATION_CASES = [
-    (2, 3, 5, 7, 0, 1),
-    (1, 3, 6, 9, 4, 1),
-    (1, 2, 7, 5, 2, 2),
-    (1, 2, 3, 4, 4, 2),
-]
-
-
-@pytest.mark.parametrize("case", CORRELATION_CASES, ids=str)
-def test_correlation_matches_reference(backend, case):
-    torch.manual_seed(0)
-    batch, channels, height, width, displacement, dilation = case
-    f1 = _randn(batch, channels, height, width)
-    f2 = _randn(batch, channels, height, width)
-    _check(backend.correlation, reference.correlation, (f1, f2, displacement, dilation))
-
-
-def test_correlation_non_contiguous_float64(backend):
-    torch.manual_seed(1)
-    f1 = torch.randn(1, 5, 4, 3, dtype=torch.float64).permute(0, 3, 2, 1).to(DEVICE)  # (1,3,4,5)
-    f2 = torch.randn(1, 3, 4, 5, dtype=torch.float64).to(DEVICE)
-    f2 = f2.to(memory_format=torch.channels_last)
-    f1.requires_grad_()
-    f2.requires_grad_()
-    assert not f1.is_contiguous() and not f2.is_contiguous()
-    _check(backend.correlation, reference.correlation, (f1, f2, 1, 1), atol=1e-12, rtol=1e-10)
-
-
-def test_correlation_empty_inputs(backend):
-    empty_batch = torch.randn(0, 3, 4, 5, device=DEVICE)
-    assert backend.correlation(empty_batch, empty_batch, 2).shape == (0, 25, 4, 5)
-    no_channels = torch.randn(2, 0, 4, 5, device=DEVICE)
-    out = backend.correlation(no_channels, no_channels, 1)
-    torch.testing.assert_close(out, reference.correlation(no_channels, no_channels, 1))
-
-
-def test_every_op_accepts_batch_zero(backend):
-    f, m, flow = (torch.randn(0, c, 3, 4, device=DEVICE, requires_grad=True) for c in (3, 2, 2))
-    outputs = [
-        backend.correlation(f, f, 1),
-        backend.dual_head_correlation(f, m, f, m, 1),
-        backend.backward_warp(f, flow),
-        backend.dual_head_product(f, m),
-    ]
-    assert [tuple(o.shape) for o in outputs] == [
-        (0, 9, 3, 4),
-        (0, 9, 3, 4),
-        (0, 3, 3, 4),
-        (0, 6, 3, 4),
-    ]
-    assert backend.backward_warp_mask(flow).shape == (0, 1, 3, 4)
-    grads = torch.autograd.grad(sum(o.sum() for o in outputs), (f, m, flow))
-    assert [tuple(g.shape) for g in grads] == [(0, 3, 3, 4), (0, 2, 3, 4), (0, 2, 3, 4)]
-
-
-@pytest.mark.parametrize("case", [(2, 3, 5, 6, 1, 1), (1, 4, 5, 7, 2, 2)], ids=str)
-def test_dual_head_correlation_matches_composition(backend, case):
-    torch.manual_seed(2)
-    batch, channels, height, width, displacement, dilation = case
-    f1, f2 = _randn(batch, channels, height, width), _randn(batch, channels, height, width)
-    m1 = torch.rand(batch, 2, height, width, device=DEVICE, requires_grad=True)
-    m2 = torch.rand(batch, 2, height, width, device=DEVICE, requires_grad=True)
-    _check(
-        backend.dual_head_correlation,
-        reference.dual_head_correlation,
-        (f1, m1, f2, m2, displacement, dilation),
-    )
-
-
-def test_dual_head_product_matches_reference(backend):
-    torch.manual_seed(3)
-    features = torch.randn(2, 5, 7, 3, device=DEVICE).transpose(2, 3).requires_grad_()
-    masks = torch.rand(2, 3, 3, 7, device=DEVICE, requires_grad=True)  # K = 3 heads
-    _check(backend.dual_head_product, reference.dual_head_product, (features, masks))
-
-
-@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
-def test_backward_warp_matches_reference(backend, padding_mode):
-    torch.manual_seed(4)
-    x = _randn(2, 3, 5, 7)
-    flow = _randn(2, 2, 5, 7, scale=3.0)  # a good share of samples leaves the image
-    _check(
-        lambda a, b: backend.backward_warp(a, b, padding_mode),
-        lambda a, b: reference.backward_warp(a, b, padding_mode),
-        (x, flow),
-    )
-
-
-@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
-def test_backward_warp_float64_gradcheck(backend, padding_mode):
-    """float64 end to end (float64 accumulation) and the gradient against finite differences."""
-    torch.manual_seed(14)
-    x = torch.randn(1, 2, 3, 4, dtype=torch.float64, device=DEVICE, requires_grad=True)
-    # Non-integer sample points away from the border, where the bilinear map is smooth.
-    flow = torch.rand(1, 2, 3, 4, dtype=torch.float64) * 0.8 + 0.1
-    flow = (flow * torch.tensor([1.0, -1.0]).view(1, 2, 1, 1).double()).to(DEVICE)
-    flow = flow + torch.tensor([-1.0, 1.0], dtype=torch.float64, device=DEVICE).view(1, 2, 1, 1)
-    flow.requires_grad_()
-
-    def warp(a, b):
-        return backend.backward_warp(a, b, padding_mode)
-
-    assert torch.autograd.gradcheck(warp, (x, flow), fast_mode=True)
-    _check(
-        warp,
-        lambda a, b: reference.backward_warp(a, b, padding_mode),
-        (x, flow),
-        atol=1e-12,
-        rtol=1e-10,
-    )
-
-
-def test_backward_warp_many_targets_per_source(backend):
-    """Flow that contracts the image onto a few pixels: long, uneven per-source gather lists."""
-    torch.manual_seed(5)
-    height, width = 6, 8
-    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
-    towards_centre = torch.stack((3.3 - xs, 2.6 - ys)).float() * 0.9
-    flow = (towards_centre + 0.2 * torch.randn(2, 2, height, width)).to(DEVICE).requires_grad_()
-    x = _randn(2, 4, height, width)
-    _check(backend.backward_warp, reference.backward_warp, (x, flow))
-
-
-@pytest.mark.parametrize("shape", [(1, 2, 1, 6), (1, 2, 4, 1)], ids=str)
-def test_backward_warp_size_one_dimension(backend, shape):
-    torch.manual_seed(6)
-    x = _randn(*shape)
-    flow = _randn(shape[0], 2, *shape[2:])
-    for mode in ("zeros", "border"):
-        _check(
-            lambda a, b, m=mode: backend.backward_warp(a, b, m),
-            lambda a, b, m=mode: reference.backward_warp(a, b, m),
-            (x, flow),
-        )
+    backend_name = "triton"
+    device = DEVICE
 
 
 @pytest.mark.parametrize("needed", ["x", "flow"])
@@ -243,39 +94,13 @@ def test_backward_warp_computes_only_the_gradients_asked_for(backend, needed, mo
     assert (flow if needed == "x" else x).grad is None
 
 
-def test_backward_warp_grad_is_reproducible(backend):
-    torch.manual_seed(7)
-    x, flow = _randn(1, 3, 5, 6), _randn(1, 2, 5, 6, scale=2.0)
-    cotangent = torch.randn(1, 3, 5, 6, device=DEVICE)
-    first = torch.autograd.grad(backend.backward_warp(x, flow), (x, flow), cotangent)
-    second = torch.autograd.grad(backend.backward_warp(x, flow), (x, flow), cotangent)
-    for a, b in zip(first, second, strict=True):
-        assert torch.equal(a, b)
-
-
-def test_backward_warp_mask_matches_reference_on_the_border(backend):
-    height, width = 4, 5
-    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
-    # Samples exactly on the first/last pixel centre (inside) and a hair beyond (outside).
-    to_left_edge = torch.stack((-xs.float(), torch.zeros(height, width)))
-    to_bottom_edge = torch.stack((torch.zeros(height, width), (height - 1 - ys).float()))
-    beyond = to_left_edge - 1e-3
-    flow = torch.stack((to_left_edge, to_bottom_edge, beyond, 4 * torch.randn(2, height, width)))
-    flow = flow.to(DEVICE)
-    mask = backend.backward_warp_mask(flow)
-    torch.testing.assert_close(mask, reference.backward_warp_mask(flow), atol=0, rtol=0)
-    assert mask[0].all() and mask[1].all() and not mask[2].any()
-
-
-def test_backward_warp_mask_is_not_differentiable(backend):
-    flow = _randn(1, 2, 3, 4)
-    assert not backend.backward_warp_mask(flow).requires_grad
-
-
-def test_warp_correlation_matches_reference(backend):
-    torch.manual_seed(13)
-    f1, f2, flow = _randn(1, 3, 4, 6), _randn(1, 3, 4, 6), _randn(1, 2, 4, 6, scale=2.0)
-    _check(backend.warp_correlation, reference.warp_correlation, (f1, f2, flow, 1, 1))
+def test_forced_backend_selects_these_kernels(backend, monkeypatch):
+    """``FLOWDEPTH_OPS_BACKEND=triton`` routes the public ops to this package's functions."""
+    monkeypatch.setenv(_dispatch.ENV_VAR, "triton")
+    f1, flow = _randn(1, 3, 4, 5), _randn(1, 2, 4, 5)
+    assert _dispatch.select("correlation", f1, f1) is backend.correlation
+    assert _dispatch.select("backward_warp", f1, flow) is backend.backward_warp
+    assert _dispatch.select("dual_head_product", f1, flow) is backend.dual_head_product
 
 
 def _op_samples():
@@ -297,28 +122,6 @@ def test_opcheck(backend, index):
     name, args = _op_samples()[index]
     op = getattr(torch.ops.flowdepth_ops_triton, name).default
     torch.library.opcheck(op, args)
-
-
-def test_compile_fullgraph_forward_and_backward(backend):
-    """The ops trace with fullgraph=True (aot_eager here: no C++ compiler needed)."""
-    torch.manual_seed(9)
-    f1, f2, masks = _randn(1, 2, 4, 5), _randn(1, 2, 4, 5), _randn(1, 2, 4, 5)
-    flow = _randn(1, 2, 4, 5)
-
-    def head(ops, a, b, m, flow):
-        warped = ops.backward_warp(b, flow) * ops.backward_warp_mask(flow)
-        cost = ops.correlation(a, warped, 1) + ops.dual_head_correlation(a, m, warped, m, 1)
-        return cost.sum() + ops.dual_head_product(a, m).square().sum()
-
-    compiled = torch.compile(lambda *t: head(backend, *t), fullgraph=True, backend="aot_eager")
-    inputs = (f1, f2, masks, flow)
-    got = compiled(*inputs)
-    want = head(reference, *inputs)
-    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-    for g, w in zip(
-        torch.autograd.grad(got, inputs), torch.autograd.grad(want, inputs), strict=True
-    ):
-        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=str)
@@ -348,29 +151,6 @@ def test_half_precision_keeps_dtype_and_accumulates_in_float32(backend, dtype):
     mask = backend.backward_warp_mask(large)
     assert mask.dtype == dtype
     torch.testing.assert_close(mask.float(), reference.backward_warp_mask(large.float()))
-
-
-def test_public_api_runs_triton_when_forced(backend, monkeypatch):
-    """``FLOWDEPTH_OPS_BACKEND=triton`` routes the public ops to these kernels."""
-    import flowdepth_ops
-    from flowdepth_ops import _dispatch
-
-    monkeypatch.setenv("FLOWDEPTH_OPS_BACKEND", "triton")
-    torch.manual_seed(15)
-    f1, f2, flow = _randn(1, 3, 4, 5), _randn(1, 3, 4, 5), _randn(1, 2, 4, 5)
-    masks = torch.rand(1, 2, 4, 5, device=DEVICE, requires_grad=True)
-    assert _dispatch.select("correlation", f1, f2) is backend.correlation
-    assert _dispatch.select("backward_warp", f1, flow) is backend.backward_warp
-    _check(flowdepth_ops.correlation, reference.correlation, (f1, f2, 2, 1))
-    _check(flowdepth_ops.backward_warp, reference.backward_warp, (f1, flow))
-    _check(flowdepth_ops.dual_head_product, reference.dual_head_product, (f1, masks))
-    _check(
-        flowdepth_ops.dual_head_correlation,
-        reference.dual_head_correlation,
-        (f1, masks, f2, masks, 1, 1),
-    )
-    mask = flowdepth_ops.backward_warp_mask(flow)
-    torch.testing.assert_close(mask, reference.backward_warp_mask(flow), atol=0, rtol=0)
 
 
 @pytest.mark.slow
