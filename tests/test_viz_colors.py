@@ -75,16 +75,24 @@ def test_layouts_dtype_and_shape():
         flow_to_color(np.zeros((3, 4, 5)))
 
 
-def test_magma_lut_matches_control_points_and_is_monotonic():
+def test_magma_lut_is_matplotlibs_and_rises_in_luminance():
+    """The table is matplotlib's magma as bytes (what monodepth2's ``(to_rgba * 255).astype
+    (np.uint8)`` figures show); its luminance rises, up to the bytes' truncation."""
     lut = get_lut("magma")
     assert lut.shape == (256, 3) and lut.dtype == np.uint8
-    assert lut[0].tolist() == [0, 0, 4]
-    assert lut[128].tolist() == [183, 55, 121]  # matplotlib magma(128 / 255) * 255, rounded
-    assert lut[255].tolist() == [252, 253, 191]
+    assert lut[0].tolist() == [0, 0, 3]
+    assert lut[128].tolist() == [182, 54, 121]
+    assert lut[255].tolist() == [251, 252, 191]
     luminance = lut.astype(float) @ [0.299, 0.587, 0.114]
-    assert np.all(np.diff(luminance) > 0)
+    assert np.all(np.diff(luminance) > -0.5)
     with pytest.raises(ValueError, match="unknown colormap"):
         get_lut("jet")
+
+
+def test_magma_lut_equals_matplotlib_byte_for_byte():
+    colormaps = pytest.importorskip("matplotlib").colormaps
+    expected = colormaps["magma"](np.arange(256), bytes=True)[:, :3]
+    np.testing.assert_array_equal(get_lut("magma"), expected)
 
 
 def test_colorize_percentile_scaling():

@@ -1,8 +1,7 @@
 """Colormaps without matplotlib: magma (depth / disparity) and a blue-white-red diverging map.
 
-Each map is a short table of control points interpolated linearly to a 256-entry LUT. The magma
-points are every 16th entry of matplotlib's 256-entry table (van der Walt & Smith, CC0), so the
-LUT stays within a couple of levels of the original.
+magma is matplotlib's own 256-entry table, byte for byte, so figures compare with monodepth2's;
+coolwarm is a short table of control points interpolated linearly to a 256-entry LUT.
 """
 
 from __future__ import annotations
@@ -12,29 +11,27 @@ import torch
 
 from ..arrays import to_numpy_2d
 
-# (position in [0, 1], r, g, b) with r, g, b in [0, 1]; positions are table index / 255.
-_MAGMA_POINTS = np.array(
-    [
-        (0, 0.001462, 0.000466, 0.013866),
-        (16, 0.039608, 0.031090, 0.133515),
-        (32, 0.113094, 0.065492, 0.276784),
-        (48, 0.211718, 0.061992, 0.418647),
-        (64, 0.316654, 0.071690, 0.485380),
-        (80, 0.414709, 0.110431, 0.504662),
-        (96, 0.512831, 0.148179, 0.507648),
-        (112, 0.613617, 0.181811, 0.498536),
-        (128, 0.716387, 0.214982, 0.475290),
-        (144, 0.816914, 0.255895, 0.436461),
-        (160, 0.904281, 0.319610, 0.388137),
-        (176, 0.960949, 0.418323, 0.359630),
-        (192, 0.986700, 0.535582, 0.382210),
-        (208, 0.996096, 0.653659, 0.446213),
-        (224, 0.996898, 0.769591, 0.534892),
-        (240, 0.992440, 0.884330, 0.640099),
-        (255, 0.987053, 0.991438, 0.749504),
-    ]
+# matplotlib's magma (van der Walt & Smith, CC0) as 256 RGB byte triples, exactly what
+# ``matplotlib.colormaps["magma"](np.arange(256), bytes=True)`` gives.
+_MAGMA_HEX = (
+    "00000300000400000601000701010901010b02020d02020f03031104031304041505041706051907051b08061d09071f"
+    "0a07220b08240c09260d0a280e0a2a0f0b2c100c2f110c31120d33140d35150e38160e3a170f3c180f3f1a10411b1044"
+    "1c10461e10491f114b20114d2211502311522511552611572811592a115c2b115e2d10602f1062301065321067341068"
+    "350f6a370f6c390f6e3b0f6f3c0f713e0f72400f73420f74430f75450f76470f774810784a10794b10794d117a4f117b"
+    "50127b52127c53137c55137d57147d58157e5a157e5b167e5d177e5e177f60187f61187f63197f651a80661a80681b80"
+    "691c806b1c806c1d806e1e816f1e81711f81731f817420817621817721817922817a22817c23817e24817f2481812581"
+    "8225818426818526818727818928818a28818c29808d29808f2a80912a80922b80942b80952c80972c7f992d7f9a2d7f"
+    "9c2e7f9e2e7e9f2f7ea12f7ea3307ea4307da6317da7317da9327cab337cac337bae347bb0347bb1357ab3357ab53679"
+    "b63679b83778b93778bb3877bd3977be3976c03a75c23a75c33b74c53c74c63c73c83d72ca3e72cb3e71cd3f70ce4070"
+    "d0416fd1426ed3426dd4436dd6446cd7456bd9466ada4769dc4869dd4968de4a67e04b66e14c66e24d65e44e64e55063"
+    "e65162e75262e85461ea5560eb5660ec585fed595fee5b5eee5d5def5e5df0605df1615cf2635cf3655cf3675bf4685b"
+    "f56a5bf56c5bf66e5bf6705bf7715bf7735cf8755cf8775cf9795cf97b5df97d5dfa7f5efa805efa825ffb8460fb8660"
+    "fb8861fb8a62fc8c63fc8e63fc9064fc9265fc9366fd9567fd9768fd9969fd9b6afd9d6bfd9f6cfda16efda26ffda470"
+    "fea671fea873feaa74feac75feae76feaf78feb179feb37bfeb57cfeb77dfeb97ffebb80febc82febe83fec085fec286"
+    "fec488fec689fec78bfec98dfecb8efdcd90fdcf92fdd193fdd295fdd497fdd698fdd89afdda9cfddc9dfddd9ffddfa1"
+    "fde1a3fce3a5fce5a6fce6a8fce8aafceaacfcecaefceeb0fcf0b1fcf1b3fcf3b5fcf5b7fbf7b9fbf9bbfbfabdfbfcbf"
 )
-_MAGMA_POINTS[:, 0] /= 255.0
+_MAGMA_LUT = np.frombuffer(bytes.fromhex(_MAGMA_HEX), dtype=np.uint8).reshape(256, 3).copy()
 
 # Moreland's "cool to warm" diverging map: blue (negative) - light grey (zero) - red (positive).
 _COOLWARM_POINTS = np.array(
@@ -61,7 +58,7 @@ def _lut_from_points(points: np.ndarray, size: int = 256) -> np.ndarray:
 
 
 COLORMAPS: dict[str, np.ndarray] = {
-    "magma": _lut_from_points(_MAGMA_POINTS),
+    "magma": _MAGMA_LUT,
     "coolwarm": _lut_from_points(_COOLWARM_POINTS),
     "gray": np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, axis=1),
 }
