@@ -18,7 +18,8 @@ from flowdepth.data.flow_io import (
     write_kitti_depth,
     write_kitti_flow,
 )
-from flowdepth.data.png import read_image, read_ppm, write_png
+from flowdepth.data.images import read_image
+from flowdepth.data.png import read_ppm, write_png
 from flowdepth_ops import backward_warp
 
 

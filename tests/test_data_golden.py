@@ -31,7 +31,7 @@ from flowdepth.data.flow_io import (
     write_kitti_depth,
     write_kitti_flow,
 )
-from flowdepth.data.png import read_image
+from flowdepth.data.images import read_image
 from flowdepth.data.ppm import read_ppm, write_ppm
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

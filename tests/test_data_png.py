@@ -11,11 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flowdepth.data import DataFileNotFoundError, DataFormatError
+from flowdepth.data.images import read_image
 from flowdepth.data.png import (
     PNG_SIGNATURE,
     decode_png,
     encode_png,
-    read_image,
     read_png,
     read_ppm,
     write_png,

@@ -15,8 +15,9 @@ from flowdepth.cli import main
 from flowdepth.data.check import Problem, check_dataset
 from flowdepth.data.errors import DataFormatError
 from flowdepth.data.flow_io import read_flo, read_kitti_depth, read_kitti_flow, write_flo
+from flowdepth.data.images import read_image
 from flowdepth.data.kitti import KittiFlowDataset, KittiRawDataset
-from flowdepth.data.png import read_image, read_png, write_png
+from flowdepth.data.png import read_png, write_png
 from flowdepth.data.synthetic import SyntheticConfig, generate_dataset
 from flowdepth.data.velodyne import load_velodyne_points
 

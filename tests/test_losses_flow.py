@@ -275,7 +275,7 @@ def test_ground_truth_flow_explains_real_flyingchairs_frames_best(shared_data, p
     import numpy as np
 
     from flowdepth.data.flow_io import read_flo
-    from flowdepth.data.png import read_image
+    from flowdepth.data.images import read_image
 
     folder = shared_data / "flyingchairs"
 

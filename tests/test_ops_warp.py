@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from ops_samples import CPP_BUILT, assert_matches_reference, make, require_cpp, use_backend
 
 import flowdepth_ops
-from flowdepth.data import flow_io, png
+from flowdepth.data import flow_io, images
 from flowdepth_ops import reference
 
 
@@ -127,7 +127,7 @@ def read_flo(path: Path) -> torch.Tensor:
 
 def read_image(path: Path) -> torch.Tensor:
     """PNG/PPM frame -> (1, 3, H, W) float32 in [0, 1]."""
-    return torch.from_numpy(png.read_image(path)).permute(2, 0, 1).unsqueeze(0).float() / 255.0
+    return torch.from_numpy(images.read_image(path)).permute(2, 0, 1).unsqueeze(0).float() / 255.0
 
 
 PAIRS = {

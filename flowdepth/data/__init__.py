@@ -1,6 +1,6 @@
 """Data: image/flow/depth file formats, KITTI readers and the synthetic scene generator.
 
-Submodules: ``png`` (PNG/PPM codec), ``flow_io`` (.flo, KITTI flow/depth PNG), ``calib``,
+Submodules: ``images`` (frames of any format), ``png`` (PNG/PPM codec), ``flow_io`` (.flo, KITTI flow/depth PNG), ``calib``,
 ``splits``, ``velodyne``, ``augment``, ``kitti`` (datasets), ``synthetic`` (generator).
 """
 
@@ -13,6 +13,7 @@ from .flow_io import (
     write_kitti_depth,
     write_kitti_flow,
 )
+from .images import read_image
 from .kitti import (
     KITTI_NORMALISED_K,
     KittiFlowDataset,
@@ -20,7 +21,7 @@ from .kitti import (
     load_gt_depths,
     scale_intrinsics,
 )
-from .png import read_image, read_png, read_ppm, write_png, write_ppm
+from .png import read_png, read_ppm, write_png, write_ppm
 from .splits import read_split, write_split
 from .velodyne import generate_depth_map
 

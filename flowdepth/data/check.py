@@ -1,7 +1,7 @@
 """Scan a KITTI-raw and/or KITTI-2015 tree and report every bad file at once.
 
 :func:`check_dataset` decodes every file the readers of :mod:`flowdepth.data` would open
-(images, depth and flow PNGs, ``.flo``, velodyne scans, calib files, split files,
+(PNG and JPEG frames, depth and flow PNGs, ``.flo``, velodyne scans, calib files, split files,
 ``gt_depths.npz``) and checks that the files a split or a flow pair names exist. Problems are
 collected, not raised, so one run lists all of them (``flowdepth check-data ROOT``).
 
@@ -20,8 +20,9 @@ from pathlib import Path
 from .calib import read_calib_file
 from .errors import DataFormatError
 from .flow_io import read_flo, read_kitti_depth, read_kitti_flow
+from .images import FRAME_EXTENSIONS, JPEG_SUFFIXES, read_image
 from .kitti import load_gt_depths
-from .png import read_image, read_png
+from .png import read_png
 from .splits import SIDES, read_split
 from .velodyne import load_velodyne_points
 
@@ -61,10 +62,6 @@ def _try(problems: list[Problem], path: Path, read: Callable[[Path], object]) ->
     return None
 
 
-def _read_png_image(path: Path) -> object:
-    return read_image(path)
-
-
 def _check_single_channel_png(path: Path) -> object:
     samples = read_png(path)
     if samples.ndim != 2:
@@ -92,7 +89,9 @@ def _reader_for(path: Path) -> Callable[[Path], object] | None:
         for part in reversed(path.parts[:-1]):
             if part in READERS_BY_FOLDER:
                 return READERS_BY_FOLDER[part]
-        return _read_png_image
+        return read_image
+    if suffix in JPEG_SUFFIXES:
+        return read_image
     return None
 
 
@@ -130,10 +129,12 @@ def _check_split(split_file: Path, data_root: Path, problems: list[Problem]) -> 
     missing: set[Path] = set()
     for number, (folder, frame, side) in enumerate(entries, start=1):
         for offset in offsets:
-            path = (
-                data_root / folder / f"image_0{SIDES[side]}" / "data" / f"{frame + offset:010d}.png"
-            )
-            if path not in missing and not path.is_file():
+            stem = data_root / folder / f"image_0{SIDES[side]}" / "data" / f"{frame + offset:010d}"
+            paths = [stem.with_name(stem.name + extension) for extension in FRAME_EXTENSIONS]
+            if any(path.is_file() for path in paths):
+                continue
+            path = paths[0]
+            if path not in missing:
                 missing.add(path)
                 problems.append(
                     Problem(

@@ -28,7 +28,8 @@ from .augment import ColorJitter
 from .calib import read_rectified_intrinsics
 from .errors import DataFormatError, require_file
 from .flow_io import read_kitti_depth, read_kitti_flow
-from .png import read_image, read_png
+from .images import FRAME_EXTENSIONS, read_image
+from .png import read_png
 from .splits import SIDES, read_split
 from .velodyne import generate_depth_map
 
@@ -74,7 +75,9 @@ def load_gt_depths(npz_path: str | Path) -> list[np.ndarray]:
 class KittiRawDataset(Dataset):
     """Monocular snippets from a KITTI-raw tree, as monodepth2's ``KITTIRAWDataset``.
 
-    Files: ``data_root/<folder>/image_0{2,3}/data/%010d<img_ext>``; ground-truth depth from
+    Files: ``data_root/<folder>/image_0{2,3}/data/%010d<img_ext>`` (``img_ext`` ``.png`` or
+    ``.jpg`` as monodepth2's preparation writes them; None: whichever of ``FRAME_EXTENSIONS``
+    the first split entry's frame has); ground-truth depth from
     ``<folder>/proj_depth/groundtruth/image_0X/%010d.png`` (KITTI depth PNG) or, failing
     that, ``<folder>/velodyne_points/data/%010d.bin`` projected with the DATE folder's calib.
 
@@ -106,7 +109,7 @@ class KittiRawDataset(Dataset):
         width: int,
         frame_offsets: Sequence[int] = (0, -1, 1),
         is_train: bool = False,
-        img_ext: str = ".png",
+        img_ext: str | None = None,
         intrinsics: str = "auto",
         check_files: bool = True,
     ) -> None:
@@ -117,7 +120,7 @@ class KittiRawDataset(Dataset):
         self.height, self.width = int(height), int(width)
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         self.is_train = is_train
-        self.img_ext = img_ext
+        self.img_ext = self._detect_image_extension() if img_ext is None else img_ext
         self.intrinsics = intrinsics
         self._calib_cache: dict[tuple[str, int], np.ndarray] = {}
         if check_files:
@@ -150,6 +153,18 @@ class KittiRawDataset(Dataset):
             / "data"
             / f"{frame_index:010d}{self.img_ext}"
         )
+
+    def _detect_image_extension(self) -> str:
+        """The first of ``FRAME_EXTENSIONS`` that the first entry's frame exists with (``.png``
+        when none does; the file check then names the missing frame)."""
+        if not self.entries:
+            return FRAME_EXTENSIONS[0]
+        folder, frame_index, side = self.entries[0]
+        stem = self.data_root / folder / f"image_0{SIDES[side]}" / "data" / f"{frame_index:010d}"
+        for extension in FRAME_EXTENSIONS:
+            if stem.with_name(stem.name + extension).is_file():
+                return extension
+        return FRAME_EXTENSIONS[0]
 
     def depth_path(self, folder: str, frame_index: int, side: str) -> Path:
         return (

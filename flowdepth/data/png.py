@@ -3,7 +3,8 @@
 Pillow decodes 16-bit RGB PNGs (the KITTI flow ground truth) to 8 bits, so flowdepth reads
 and writes PNGs itself: zlib plus the five PNG row filters.
 
-PPM/PGM live in :mod:`flowdepth.data.ppm` (re-exported here); :func:`read_image` reads both.
+PPM/PGM live in :mod:`flowdepth.data.ppm` (re-exported here); :func:`flowdepth.data.images.read_image`
+reads frames of any format (JPEG and 8-bit PNG through Pillow, 16-bit PNG through this codec).
 
 Supported: non-interlaced PNGs of colour types gray (1/2/4/8/16 bit), gray+alpha, RGB,
 RGBA (8/16 bit) and palette (1/2/4/8 bit, with ``tRNS`` alpha). Chunk CRCs are checked.
@@ -11,7 +12,7 @@ Adam7-interlaced files raise :class:`DataFormatError`.
 
 Arrays: ``(H, W)`` for one channel, ``(H, W, C)`` otherwise; uint8 for bit depths <= 8,
 uint16 for 16. :func:`read_png` returns the stored sample values unscaled (a 1-bit gray
-image gives 0/1); :func:`read_image` normalises anything to ``(H, W, 3)`` uint8.
+image gives 0/1); :func:`to_rgb8` normalises any decoded image to ``(H, W, 3)`` uint8.
 
 The encoder is deterministic (fixed zlib level, no time or text chunks). It picks, per row,
 the None/Sub/Up filter with the smallest sum of absolute residuals; Average and Paeth are
@@ -35,7 +36,6 @@ __all__ = [
     "decode_ppm",
     "encode_png",
     "encode_ppm",
-    "read_image",
     "read_png",
     "read_ppm",
     "to_rgb8",
@@ -284,8 +284,6 @@ def write_png(path: str | Path, array: np.ndarray, level: int = COMPRESSION_LEVE
 
 # ----------------------------------------------------------------------------- any image
 
-_PPM_SUFFIXES = (".ppm", ".pgm", ".pnm")
-
 
 def to_rgb8(samples: np.ndarray, bit_depth: int | None = None) -> np.ndarray:
     """Any decoded image -> ``(H, W, 3)`` uint8 (alpha dropped, gray repeated, 16 bit scaled)."""
@@ -300,15 +298,3 @@ def to_rgb8(samples: np.ndarray, bit_depth: int | None = None) -> np.ndarray:
     if bit_depth is not None and bit_depth < 8:
         return (samples.astype(np.uint16) * 255 // ((1 << bit_depth) - 1)).astype(np.uint8)
     return np.ascontiguousarray(samples)
-
-
-def read_image(path: str | Path) -> np.ndarray:
-    """Read a ``.png``, ``.ppm``, ``.pgm`` or ``.pnm`` image as ``(H, W, 3)`` uint8 RGB."""
-    path = require_file(path)
-    suffix = path.suffix.lower()
-    if suffix == ".png":
-        samples, depth = _decode(path.read_bytes(), path)
-        return to_rgb8(samples, depth)
-    if suffix in _PPM_SUFFIXES:
-        return to_rgb8(decode_ppm(path.read_bytes(), path))
-    raise DataFormatError(path, f"unknown image extension {suffix!r} (expected .png or .ppm)")

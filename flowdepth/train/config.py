@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..data.images import FRAME_EXTENSIONS
+
 STAGE_NAMES = ("depth", "flow", "f2d")
 VARIANTS = ("I", "II", "III", "IV", "V", "VI")
 
@@ -35,7 +37,9 @@ class DataConfig:
     ``root`` is a KITTI-raw tree (monodepth2 layout) with ``splits/<split>/train_files.txt``.
     When ``generate_if_missing`` is set and the split file does not exist, the synthetic
     default dataset is rendered into ``root``'s parent first (``<parent>/raw`` is its KITTI-raw
-    tree), so a plain ``flowdepth train`` works without a download.
+    tree), so a plain ``flowdepth train`` works without a download. ``img_ext``: the frames'
+    extension, ``.png`` or ``.jpg``/``.jpeg`` (monodepth2's KITTI preparation writes JPEG);
+    None detects it from the first training frame.
     """
 
     root: str = "data/synthetic/raw"
@@ -47,6 +51,7 @@ class DataConfig:
     augment: bool = True
     num_workers: int = 0
     generate_if_missing: bool = True
+    img_ext: str | None = None
 
 
 @dataclass
@@ -220,6 +225,11 @@ def validate(config: TrainConfig) -> None:
     if 0 not in config.data.frame_offsets or 1 not in config.data.frame_offsets:
         raise ConfigError(
             f"data.frame_offsets must contain 0 and 1 (frames t and t+1), got {config.data.frame_offsets}"
+        )
+    if config.data.img_ext not in (None, *FRAME_EXTENSIONS):
+        raise ConfigError(
+            f"data.img_ext must be one of {', '.join(FRAME_EXTENSIONS)} or null (detect), got "
+            f"{config.data.img_ext!r}"
         )
     if config.batch_size < 1:
         raise ConfigError(f"batch_size must be >= 1, got {config.batch_size}")

@@ -58,6 +58,7 @@ def build_train_dataset(data: DataConfig, context: DistributedContext) -> Datase
         data.width,
         frame_offsets=tuple(data.frame_offsets),
         is_train=data.augment,
+        img_ext=data.img_ext,
     )
 
 
