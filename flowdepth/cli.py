@@ -147,6 +147,7 @@ def _add_ablation(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--seeds", type=int, default=1, help="train each variant with seeds 0..N-1 (mean ± std)"
     )
+    p.add_argument("--threads", type=int, default=None, help="torch threads per run")
     p.set_defaults(func=_run_ablation)
 
 
@@ -159,6 +160,7 @@ def _run_ablation(args: argparse.Namespace) -> None:
         variants=args.variants.split(","),
         steps=args.steps,
         seeds=args.seeds,
+        threads=args.threads,
     )
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from flowdepth.apps.ablation import check_findings, format_findings
+from flowdepth.apps.ablation import check_findings, format_findings, run_ablation
 from flowdepth.apps.demo import DemoSettings, run_demo
 from flowdepth.apps.evaluation import evaluate_checkpoint
 from flowdepth.apps.predict import frame_pairs, predict_paths
@@ -244,3 +244,25 @@ def test_ablation_findings_compare_the_change_with_the_seeds_spread():
     verdicts = {f["finding"]: f["verdict"] for f in check_findings(summary)}
     assert verdicts["dual-head improves flow (without EMA)"] == "opposite"
     assert "| D2F improves flow | I → II | epe_noc |" in format_findings(check_findings(summary))
+
+
+def test_ablation_keeps_finished_runs_and_resumes_cut_off_ones(tmp_path, capsys):
+    """A rerun into the same folder reuses a finished run's result; a run cut off after its
+    last checkpoint resumes from it and ends with the same model, hence the same metrics."""
+    torch.set_num_threads(1)
+    first = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY)
+    result_path = tmp_path / "run_I_seed0" / "result.json"
+    assert result_path.is_file()
+    capsys.readouterr()
+    again = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY)
+    assert "kept the result" in capsys.readouterr().out
+    for key in ("abs_rel", "epe", "epe_noc", "zero_flow_epe"):
+        assert again[0][key] == first[0][key], key
+    result_path.unlink()  # as if evaluation had been cut off after training
+    resumed = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY)
+    assert "resuming from" in capsys.readouterr().out
+    for key in ("abs_rel", "epe", "epe_noc"):
+        assert resumed[0][key] == first[0][key], key
+    other_budget = run_ablation(tmp_path, variants=["I"], steps=2, seeds=1, sizes=TINY)
+    assert "kept the result" not in capsys.readouterr().out
+    assert other_budget[0]["abs_rel"] != first[0]["abs_rel"]

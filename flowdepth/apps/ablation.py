@@ -7,11 +7,20 @@ the initial weights, the data order and the augmentation). Writes, into the outp
   findings checked against the seeds' spread (:func:`check_findings`);
 - ``ablation.csv`` / ``ablation.json``: every run's row (``seed`` column) and the summary;
 - ``bubble_chart.png`` when matplotlib is installed (the means).
+
+The full table takes hours on a CPU, so it can be built in pieces: each run keeps its result in
+``run_<variant>_seed<seed>/result.json`` and a rerun into the same folder with the same settings
+reuses it; a run that was cut off resumes from its last checkpoint (every
+``CHECKPOINT_EVERY`` steps and at each stage's end), taking the steps it would have taken.
+E.g. ``--variants I,II`` today, ``--variants III,IV,V,VI`` tomorrow, then all variants once more
+to write the table from the kept results.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -37,6 +46,7 @@ QUICK_STEPS = (20, 20, 10)
 # flow / F2D step at 64x192, batch 4 (the matching term makes a flow step ~1.3x as long),
 # plus ~20 s of evaluation -> ~410 s per run. A 2-core AMD EPYC VM takes about 2.3x as long.
 FULL_STEPS = (150, 140, 30)
+CHECKPOINT_EVERY = 50
 
 # The paper's directional claims (Sec. IV-A): (finding, from, to, metric); lower is better.
 PAPER_FINDINGS: tuple[tuple[str, str, str, str], ...] = (
@@ -59,8 +69,14 @@ def run_ablation(
     variants: list[str] | None = None,
     steps: int | None = None,
     seeds: int = 1,
+    threads: int | None = None,
+    sizes: DemoSettings | None = None,
 ) -> list[dict]:
-    """Train + evaluate each variant with each seed on the same data and step budget.
+    """Train + evaluate each variant with each seed on the same data and step budget, reusing
+    the results of runs already finished in ``out_dir`` with the same settings.
+
+    ``sizes``: the data and batch sizes (default: the demo's, :class:`DemoSettings`); its steps,
+    variant and seed are replaced by the budget and each run's.
 
     Returns the summary rows (one per variant, ``mean`` and ``key_std``; see
     :func:`flowdepth.evaluate.report.summarise_runs`).
@@ -76,7 +92,7 @@ def run_ablation(
         budget = (steps, steps, max(1, steps // 3))
     torch.set_flush_denormal(True)
     out = Path(out_dir)
-    base = DemoSettings(steps=budget)
+    base = dataclasses.replace(sizes or DemoSettings(), steps=budget, seed=0)
     data_dir = prepare_synthetic_data(out / "data", base)
     started = time.perf_counter()
     runs: list[dict] = []
@@ -84,9 +100,11 @@ def run_ablation(
         for seed in range(seeds):
             settings = dataclasses.replace(base, variant=variant, seed=seed)
             print(
-                f"== variant {variant} seed {seed}: {DESCRIPTIONS[variant]} ({sum(budget)} steps)"
+                f"== run {len(runs) + 1}/{len(variants) * seeds}: variant {variant} seed {seed}: "
+                f"{DESCRIPTIONS[variant]} ({sum(budget)} steps)"
             )
-            runs.append(_train_and_evaluate(settings, data_dir, out / f"run_{variant}_seed{seed}"))
+            run_dir = out / f"run_{variant}_seed{seed}"
+            runs.append(_finished_run(settings, run_dir, threads, data_dir))
             write_json(out / "ablation.json", {"steps": budget, "seeds": seeds, "runs": runs})
     summary = summarise_runs(runs)
     minutes = (time.perf_counter() - started) / 60
@@ -109,11 +127,45 @@ def run_ablation(
     return summary
 
 
-def _train_and_evaluate(settings: DemoSettings, data_dir: Path, run_dir: Path) -> dict:
+def _finished_run(
+    settings: DemoSettings, run_dir: Path, threads: int | None, data_dir: Path
+) -> dict:
+    """The result row of one run: kept from an earlier call with the same settings, or
+    trained (resumed from its last checkpoint when one is there) and evaluated now."""
+    result_path, settings_path = run_dir / "result.json", run_dir / "ablation_settings.json"
+    key = json.loads(json.dumps(dataclasses.asdict(settings)))
+    if result_path.is_file():
+        kept = json.loads(result_path.read_text())
+        if kept.get("settings") == key:
+            print(f"   kept the result in {result_path}")
+            return kept["result"]
+    if run_dir.exists() and _read_json(settings_path) != key:
+        print(f"   {run_dir} holds a run with other settings: starting it afresh")
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(settings_path, key)
+    result = _train_and_evaluate(settings, data_dir, run_dir, threads)
+    write_json(result_path, {"settings": key, "result": result})
+    return result
+
+
+def _read_json(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _train_and_evaluate(
+    settings: DemoSettings, data_dir: Path, run_dir: Path, threads: int | None
+) -> dict:
     from ..train.trainer import Trainer
 
     started = time.perf_counter()
-    trainer = Trainer(train_config(settings, data_dir / "raw", run_dir, None))
+    config = train_config(settings, data_dir / "raw", run_dir, threads)
+    checkpoint = run_dir / "checkpoints" / "last.pt"
+    if checkpoint.is_file():
+        print(f"   resuming from {checkpoint}")
+    resume = str(checkpoint) if checkpoint.is_file() else None
+    config = dataclasses.replace(config, checkpoint_every=CHECKPOINT_EVERY, resume=resume)
+    trainer = Trainer(config)
     trainer.fit()
     metrics = evaluate_model(trainer.model, data_dir, settings.height, settings.width)
     return {
