@@ -11,6 +11,8 @@ import dataclasses
 import sys
 from collections.abc import Callable, Sequence
 
+QUIET_HELP = "no progress bars (they show only on a terminal anyway)"
+
 
 class UserError(Exception):
     """An error caused by the user's input, printed without a traceback."""
@@ -80,7 +82,16 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="folder for metrics.json / metrics.md")
     p.add_argument("--no-median-scaling", action="store_true")
     p.add_argument("--max-images", type=int, default=None)
+    _add_device_option(p)
     p.set_defaults(func=_run_evaluate)
+
+
+def _add_device_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--device",
+        default="auto",
+        help="auto (CUDA when available), cpu, cuda or cuda:N (default auto)",
+    )
 
 
 def _flush_denormals() -> None:
@@ -101,6 +112,7 @@ def _run_evaluate(args: argparse.Namespace) -> None:
         out_dir=args.out,
         median_scaling=not args.no_median_scaling,
         max_images=args.max_images,
+        device=args.device,
     )
 
 
@@ -115,6 +127,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         default="float32",
         help="bfloat16: autocast convolutions (about 2x faster on CPUs with AMX/AVX-512 BF16)",
     )
+    _add_device_option(p)
     p.set_defaults(func=_run_predict)
 
 
@@ -122,7 +135,7 @@ def _run_predict(args: argparse.Namespace) -> None:
     from .apps.predict import predict_paths
 
     _flush_denormals()
-    predict_paths(args.inputs, args.checkpoint, args.out, args.precision)
+    predict_paths(args.inputs, args.checkpoint, args.out, args.precision, device=args.device)
 
 
 def _add_params(sub: argparse._SubParsersAction) -> None:
@@ -255,23 +268,33 @@ def build_parser() -> argparse.ArgumentParser:
         description="Joint monocular depth and optical flow (D2F/F2D/dual-head/EMA).",
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks")
+    parser.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     parser.add_argument(
         "--version", action=_VersionAction, help="print the version, torch's and the op backends"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in SUBCOMMANDS:
         add(sub)
+    for name, subparser in sub.choices.items():
+        if name != "train":  # the trainer's own parser takes --quiet
+            # SUPPRESS: a subcommand without the option keeps the top-level value
+            subparser.add_argument(
+                "--quiet", action="store_true", default=argparse.SUPPRESS, help=QUIET_HELP
+            )
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .progress import set_progress
+
     parser = build_parser()
     # `train` forwards everything (its own --help included) to flowdepth.train's parser.
     args, unknown = parser.parse_known_args(argv)
     if args.command == "train":
-        args.rest = unknown + args.rest
+        args.rest = unknown + args.rest + (["--quiet"] if args.quiet else [])
     elif unknown:
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    set_progress(not args.quiet)
     try:
         args.func(args)
     except KeyboardInterrupt:

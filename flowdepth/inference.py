@@ -11,6 +11,28 @@ from collections.abc import Iterator
 import torch
 import torch.nn.functional as F
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` (CUDA when available, else the CPU), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``;
+    a CUDA device this torch cannot reach raises ``ValueError`` saying why."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda" or name.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"--device {name}: CUDA is not available (torch {torch.__version__}, "
+                f"built with CUDA {torch.version.cuda or 'none'})"
+            )
+        device = torch.device(name)
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA devices")
+        return device
+    raise ValueError(f"device must be one of {', '.join(DEVICES)} or cuda:N, got {name!r}")
+
 
 def model_device(model: torch.nn.Module) -> torch.device:
     """The device of the model's parameters (inputs are moved there, outputs back to CPU)."""

@@ -151,6 +151,26 @@ def test_predict_folder_rejects_frames_of_another_size(demo_run, tmp_path):
         predict_paths([str(folder)], result["checkpoint"], tmp_path / "out")
 
 
+def test_device_option_runs_evaluate_and_predict_where_asked(demo_run, tmp_path, capsys):
+    """``--device cpu`` (and ``auto`` here) run; a CUDA device this torch cannot reach is a
+    one-line error naming the option, for evaluate and predict alike."""
+    out, result = demo_run
+    checkpoint = result["checkpoint"]
+    images = sorted((out / "data" / "flow" / "training" / "image_2").glob("*.png"))[:2]
+    pair = [str(p) for p in images]
+    predict = ["predict", *pair, "--checkpoint", checkpoint, "--out", str(tmp_path)]
+    evaluate = ["evaluate", "--checkpoint", checkpoint, "--data", str(out / "data")]
+    assert main([*predict, "--device", "cpu"]) == 0
+    assert main([*evaluate, "--max-images", "1", "--device", "auto"]) == 0
+    if torch.cuda.is_available():
+        return
+    capsys.readouterr()
+    for command in (predict, evaluate):
+        assert main([*command, "--device", "cuda"]) == 2
+        error = capsys.readouterr().err.strip()
+        assert error.count("\n") == 0 and "--device cuda: CUDA is not available" in error
+
+
 def test_find_dataset_roots_rejects_unknown_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="neither a KITTI-raw tree"):
         find_dataset_roots(tmp_path)

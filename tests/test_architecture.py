@@ -27,6 +27,7 @@ LAYERS = {
     "geometry": 1,
     "arrays": 1,
     "inference": 1,
+    "progress": 1,
     "__init__": 0,  # flowdepth/__init__.py: the version only
 }
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from ..evaluate import format_table
 from ..evaluate import write_json as write_json_file
 from ..evaluate.runner import evaluate_model
+from ..inference import resolve_device
 from ..train.trained_model import load_trained_model
 
 
@@ -20,9 +21,11 @@ def evaluate_checkpoint(
     out_dir: str | Path | None = None,
     median_scaling: bool = True,
     max_images: int | None = None,
+    device: str = "cpu",
 ) -> dict:
-    """``flowdepth evaluate``: metrics of a checkpoint, printed and optionally saved."""
-    model, config = load_trained_model(checkpoint)
+    """``flowdepth evaluate``: metrics of a checkpoint, printed and optionally saved.
+    ``device``: where the network runs (``auto``, ``cpu``, ``cuda``, ``cuda:N``)."""
+    model, config = load_trained_model(checkpoint, resolve_device(device))
     height, width = config["data"]["height"], config["data"]["width"]
     row = {"model": config["variant"], "description": str(checkpoint)}
     row.update(

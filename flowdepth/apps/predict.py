@@ -16,14 +16,13 @@ import torch
 import torch.nn.functional as F
 
 from ..data.flow_io import write_flo
+from ..data.images import IMAGE_SUFFIXES, read_image
 from ..data.kitti import image_to_tensor
-from ..data.png import read_image
 from ..evaluate import resize_flow
-from ..inference import inference_precision, network_input
+from ..inference import inference_precision, model_device, network_input, resolve_device
+from ..progress import progress_bar
 from ..train.trained_model import load_trained_model
 from ..viz import colorize, flow_to_color, save_png
-
-IMAGE_SUFFIXES = (".png", ".ppm", ".pgm")
 
 
 def frame_pairs(inputs: list[str]) -> list[tuple[Path, Path]]:
@@ -32,7 +31,9 @@ def frame_pairs(inputs: list[str]) -> list[tuple[Path, Path]]:
     if len(paths) == 1 and paths[0].is_dir():
         frames = sorted(p for p in paths[0].iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if len(frames) < 2:
-            raise FileNotFoundError(f"{paths[0]} holds fewer than two .png/.ppm frames")
+            raise FileNotFoundError(
+                f"{paths[0]} holds fewer than two frames ({', '.join(IMAGE_SUFFIXES)})"
+            )
         return list(zip(frames[:-1], frames[1:], strict=True))
     if len(paths) == 2:
         for path in paths:
@@ -48,17 +49,22 @@ def _at_input_size(out, size) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def predict_paths(
-    inputs: list[str], checkpoint: str | Path, out_dir: str | Path, precision: str = "float32"
+    inputs: list[str],
+    checkpoint: str | Path,
+    out_dir: str | Path,
+    precision: str = "float32",
+    device: str = "cpu",
 ) -> list[Path]:
     """Run a checkpoint on ``inputs`` and write the outputs into ``out_dir``.
 
     Frames are read one at a time and each is encoded once (:meth:`iter_predict_sequence`), so
-    a folder of any length runs in constant memory. ``precision``: see :func:`inference_precision`.
+    a folder of any length runs in constant memory. ``precision``: see :func:`inference_precision`;
+    ``device``: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``.
     """
     pairs = frame_pairs(inputs)
-    model, config = load_trained_model(checkpoint)
+    model, config = load_trained_model(checkpoint, resolve_device(device))
     height, width = config["data"]["height"], config["data"]["width"]
-    device = next(model.parameters()).device
+    device = model_device(model)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [pairs[0][0]] + [second for _, second in pairs]
@@ -76,10 +82,11 @@ def predict_paths(
     written = []
     with inference_precision(precision, device):
         outputs = model.iter_predict_sequence(network_inputs())
-        for (first, _), output in zip(pairs, outputs, strict=True):
+        results = zip(pairs, outputs, strict=True)
+        for (first, _), output in progress_bar(results, "pairs", total=len(pairs), unit="pair"):
             disp, flow = _at_input_size(output, size)
             written.append(_write_outputs(out / first.stem, disp.cpu(), flow.cpu()))
-            print(f"{first.name} -> {out / first.stem}_{{disp,flow}}.*")
+    print(f"{len(written)} pairs -> {out}/<first frame>_{{disp,flow}}.*")
     return written
 
 

@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..progress import progress_bar
 from .calib import read_calib_file
 from .errors import DataFormatError
 from .flow_io import read_flo, read_kitti_depth, read_kitti_flow
@@ -97,15 +98,16 @@ def _reader_for(path: Path) -> Callable[[Path], object] | None:
 
 def _check_files(root: Path, problems: list[Problem]) -> list[Path]:
     """Decode every known file under ``root``; return the KITTI-2015 folders (with image_2)."""
-    flow_roots = []
+    flow_roots, to_read = [], []
     for folder, _dirs, files in _walk(root, problems):
         if folder.name == "image_2" and any(f.endswith("_10.png") for f in files):
             flow_roots.append(folder.parent)
         for name in files:
-            path = folder / name
-            reader = _reader_for(path)
+            reader = _reader_for(folder / name)
             if reader is not None:
-                _try(problems, path, reader)
+                to_read.append((folder / name, reader))
+    for path, reader in progress_bar(to_read, "files", unit="file"):
+        _try(problems, path, reader)
     return flow_roots
 
 

@@ -18,6 +18,7 @@ import torch
 from ..data.kitti import KittiFlowDataset, KittiRawDataset, load_gt_depths
 from ..inference import model_device, network_input
 from ..models import FlowDepthNet, count_parameters
+from ..progress import progress_bar
 from .depth_metrics import evaluate_depth
 from .flow_metrics import FlowMetrics, resize_flow
 from .mask_metrics import MaskSeparation
@@ -85,7 +86,8 @@ def evaluate_depth_split(
         )
     count = len(dataset) if max_images is None else min(max_images, len(dataset))
     disps = []
-    for start in range(0, count, batch_size):
+    batches = progress_bar(range(0, count, batch_size), "depth", unit="batch")
+    for start in batches:
         items = [dataset[i] for i in range(start, min(start + batch_size, count))]
         colors = torch.stack([item["color"] for item in items]).to(model_device(model))
         out = model.predict(colors[:, 0], colors[:, 1])  # colors: (B, 2, 3, H, W)
@@ -138,7 +140,7 @@ def evaluate_flow_split(
     magnitude = gt_magnitude = identical_magnitude = pixels = 0.0
     with_masks = has_dual_head(model)
     count = len(dataset) if max_images is None else min(max_images, len(dataset))
-    for index in range(count):
+    for index in progress_bar(range(count), "flow", unit="pair"):
         item = dataset[index]
         gt_height, gt_width = item["image1"].shape[-2:]
         image1 = network_input(item["image1"][None].to(device), height, width)

@@ -27,9 +27,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", help="checkpoint file, or a run folder to continue")
     parser.add_argument("--output-dir", help="run folder (config, metrics.jsonl, checkpoints/)")
     parser.add_argument("--variant", help="model variant I..VI")
+    parser.add_argument("--device", help="auto (CUDA when available), cpu or cuda")
     parser.add_argument(
         "--print-config", action="store_true", help="print the resolved config as JSON and exit"
     )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar (progress=false)")
     parser.add_argument(
         "overrides", nargs="*", metavar="key=value", help="config overrides, e.g. stages.0.epochs=1"
     )
@@ -45,9 +47,12 @@ def config_from_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bo
         ("resume", args.resume),
         ("output_dir", args.output_dir),
         ("variant", args.variant),
+        ("device", args.device),
     ):
         if value is not None:
             overrides.append(f"{key}={json.dumps(value)}")
+    if args.quiet:
+        overrides.append("progress=false")
     return load_config(args.config, overrides), args.print_config
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+
 from ..models import FlowDepthNet
 from .checkpoint import load_checkpoint
 from .config import from_dict
@@ -14,8 +16,11 @@ from .trainer import build_networks
 OPTIONS_BEFORE_THEY_EXISTED = {"cost_volume_norm": False, "mask_activation": "sigmoid"}
 
 
-def load_trained_model(checkpoint: str | Path) -> tuple[FlowDepthNet, dict]:
-    """The network stored in a training checkpoint, in eval mode, and the run's config dict."""
+def load_trained_model(
+    checkpoint: str | Path, device: str | torch.device = "cpu"
+) -> tuple[FlowDepthNet, dict]:
+    """The network stored in a training checkpoint, in eval mode on ``device``, and the run's
+    config dict."""
     payload = load_checkpoint(checkpoint)
     stored = payload["config"]
     model_options = stored.get("model", {})
@@ -24,4 +29,4 @@ def load_trained_model(checkpoint: str | Path) -> tuple[FlowDepthNet, dict]:
     config = from_dict(stored)
     model, _ = build_networks(config)
     model.load_state_dict(payload["model"])
-    return model.eval(), payload["config"]
+    return model.to(device).eval(), payload["config"]

@@ -233,7 +233,8 @@ class Trainer:
             initial=self.state.stage_step,
             desc=f"stage {index + 1}/{len(self.config.stages)} {stage.name}",
             dynamic_ncols=True,
-            disable=not (self.context.is_main and self.config.progress),
+            # None: tqdm's own rule, a bar only when stderr is a terminal
+            disable=None if self.context.is_main and self.config.progress else True,
         )
         try:
             yield bar

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...progress import progress_bar
 from ..calib import write_cam_to_cam, write_velo_to_cam
 from ..flow_io import write_kitti_depth, write_kitti_flow
 from ..png import write_png
@@ -139,9 +140,10 @@ def generate_dataset(
     jobs = [(config, str(out), index) for index in range(config.num_sequences)]
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            depths = list(pool.map(_write_sequence, jobs))
+            written = pool.map(_write_sequence, jobs)
+            depths = list(progress_bar(written, "sequences", total=len(jobs), unit="seq"))
     else:
-        depths = [_write_sequence(job) for job in jobs]
+        depths = [_write_sequence(job) for job in progress_bar(jobs, "sequences", unit="seq")]
 
     tests = set(_test_sequences(config))
     inner = range(1, config.frames_per_sequence - 1)
