@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.flowdepth-installed
-EXTRAS ?= test,triton
+EXTRAS ?= test,triton,tensorboard
 
 .PHONY: install demo test test-fast bench asan-test package-check lint clean
 

@@ -212,3 +212,32 @@ def test_checkpoint_of_another_variant_or_tampered_is_refused(full_run, syntheti
     torch.save(body, tampered)
     with pytest.raises(CheckpointError, match="integrity check"):
         Trainer(tiny_config(synthetic_raw, tmp_path, f"resume={json.dumps(str(tampered))}"))
+
+
+def test_tensorboard_log_holds_every_loss_term_the_rate_and_the_panel(synthetic_raw, tmp_path):
+    """logging.tensorboard=true: the event file holds a scalar per metrics column (the loss
+    terms and the learning rate) at the logged steps, and the prediction panel as an image."""
+    event_accumulator = pytest.importorskip(
+        "tensorboard.backend.event_processing.event_accumulator"
+    )
+    config = tiny_config(
+        synthetic_raw,
+        tmp_path,
+        "logging.tensorboard=true",
+        "logging.image_every=2",
+        steps=(2, 2, 0),
+    )
+    Trainer(config).fit()
+    events = event_accumulator.EventAccumulator(
+        str(tmp_path / "tensorboard"), size_guidance={"images": 0, "scalars": 0}
+    )
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    columns = {k for row in rows for k, v in row.items() if isinstance(v, float)} - {"epoch"}
+    assert {"train/lr", "train/loss", "train/depth", "train/flow"} <= tags
+    assert {f"train/{c}" for c in columns} <= tags
+    assert [e.step for e in events.Scalars("train/loss")] == [row["step"] for row in rows]
+    images = events.Images("prediction")
+    assert [image.step for image in images] == [2, 4]
+    assert images[0].width >= 4 * WIDTH and images[0].height >= HEIGHT  # image|disp|flow|masks

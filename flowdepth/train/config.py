@@ -173,6 +173,19 @@ class ModelOptions:
 
 
 @dataclass
+class LoggingConfig:
+    """What a run logs beside ``metrics.jsonl``.
+
+    ``tensorboard``: also write TensorBoard event files to ``<output_dir>/tensorboard`` (every
+    metrics row as scalars; needs the ``[tensorboard]`` extra). ``image_every``: steps between
+    the prediction panels logged there (image, disparity, flow, masks of a training sample).
+    """
+
+    tensorboard: bool = False
+    image_every: int = 100
+
+
+@dataclass
 class TrainConfig:
     """Everything one training run needs; saved as ``config.json`` beside every run.
 
@@ -197,6 +210,7 @@ class TrainConfig:
     device: str = "auto"
     output_dir: str = "runs/train"
     log_every: int = 10
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
     checkpoint_every: int = 0
     resume: str | None = None
     progress: bool = True
@@ -281,6 +295,8 @@ def validate(config: TrainConfig) -> None:
         )
     if not 0.0 <= config.ema_decay < 1.0:
         raise ConfigError(f"ema_decay must be in [0, 1), got {config.ema_decay}")
+    if config.logging.image_every < 1:
+        raise ConfigError(f"logging.image_every must be >= 1, got {config.logging.image_every}")
     if config.log_every < 1 or config.checkpoint_every < 0:
         raise ConfigError("log_every must be >= 1 and checkpoint_every >= 0")
     if config.device not in ("auto", "cpu", "cuda"):

@@ -59,6 +59,7 @@ from .stages import (
     set_warmup_lr,
 )
 from .state import NonFiniteLossError, TrainResult, TrainState, resolve_resume_path
+from .tensorboard import TensorBoardLog, training_panel
 
 # Spreads the sampler seeds of different stages apart (stage k, epoch e -> k * this + e).
 _STAGE_EPOCH_STRIDE = 100_003
@@ -157,6 +158,9 @@ class Trainer:
         self.run_dir = Path(config.output_dir)
         self.checkpoint_dir = self.run_dir / "checkpoints"
         self.metrics = MetricsLog(self.run_dir / "metrics.jsonl")
+        self.tensorboard: TensorBoardLog | None = None
+        if config.logging.tensorboard and self.context.is_main:
+            self.tensorboard = TensorBoardLog(self.run_dir / "tensorboard")
         self.state = TrainState()
         self.last_checkpoint: Path | None = None
         self._optimizer_state: dict[str, Any] | None = None
@@ -189,6 +193,8 @@ class Trainer:
             if not self._run_stage(result, budget):
                 break
         broadcast_buffers(self.objective, self.context)
+        if self.tensorboard is not None:
+            self.tensorboard.writer.flush()
         result.completed = self.state.stage_index >= len(self.config.stages)
         result.global_step = self.state.global_step
         result.stage_index = self.state.stage_index
@@ -262,6 +268,7 @@ class Trainer:
                 result.losses.append(terms["loss"])
                 result.final_terms = terms
                 log.add(terms)
+                self._log_panel(batch)
                 bar.update(1)
                 bar.set_postfix(
                     {k: f"{terms[k]:.4g}" for k in _PROGRESS_TERMS if k in terms}, refresh=False
@@ -404,17 +411,25 @@ class Trainer:
         means = window.flush()
         if not self.context.is_main:
             return
-        self.metrics.write(
-            {
-                "step": self.state.global_step,
-                "stage": plan.name,
-                "stage_index": plan.index,
-                "epoch": self.state.epoch,
-                "lr": optimizer.param_groups[0]["lr"],
-                "steps_per_second": steps / seconds if seconds > 0 else None,
-                **means,
-            }
-        )
+        row = {
+            "step": self.state.global_step,
+            "stage": plan.name,
+            "stage_index": plan.index,
+            "epoch": self.state.epoch,
+            "lr": optimizer.param_groups[0]["lr"],
+            "steps_per_second": steps / seconds if seconds > 0 else None,
+            **means,
+        }
+        self.metrics.write(row)
+        if self.tensorboard is not None:
+            self.tensorboard.scalars(row)
+
+    def _log_panel(self, batch: dict[str, Any]) -> None:
+        """Every ``logging.image_every`` steps, the panel of the batch's first sample."""
+        if self.tensorboard is None or self.state.global_step % self.config.logging.image_every:
+            return
+        panel = training_panel(self.model, batch, tuple(self.config.data.frame_offsets))
+        self.tensorboard.panel(self.state.global_step, panel)
 
     def _save(self, name: str, optimizer: torch.optim.Optimizer | None) -> Path:
         """Write a checkpoint on rank 0 (every rank must call: RNG states are gathered)."""
