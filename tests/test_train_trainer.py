@@ -241,3 +241,42 @@ def test_tensorboard_log_holds_every_loss_term_the_rate_and_the_panel(synthetic_
     images = events.Images("prediction")
     assert [image.step for image in images] == [2, 4]
     assert images[0].width >= 4 * WIDTH and images[0].height >= HEIGHT  # image|disp|flow|masks
+
+
+def test_validation_logs_depth_metrics_and_keeps_the_best_checkpoint(synthetic_raw, tmp_path):
+    """validation.every=2: validation rows at steps 2, 4 (mid-stage and at each stage end)
+    and 5 (the last stage's end); best.pt holds the network of the lowest abs_rel, last.pt
+    the final one."""
+    split = synthetic_raw / "splits" / "validated"  # the tiny data's own val split is empty
+    split.mkdir(exist_ok=True)
+    lines = (synthetic_raw / "splits" / "eigen_zhou" / "train_files.txt").read_text()
+    (split / "train_files.txt").write_text(lines)
+    (split / "val_files.txt").write_text(lines)
+    config = tiny_config(
+        synthetic_raw,
+        tmp_path,
+        "data.split=validated",
+        "validation.every=2",
+        "validation.max_images=2",
+        steps=(2, 2, 1),
+    )
+    trainer = Trainer(config)
+    result = trainer.fit()
+    rows = [json.loads(line) for line in (tmp_path / "validation.jsonl").read_text().splitlines()]
+    assert [row["step"] for row in rows] == [2, 4, 5]
+    assert [row["stage"] for row in rows] == ["depth", "flow", "f2d"]
+    for row in rows:
+        assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1 and row["images"] == 2
+    best_step = min(rows, key=lambda row: row["abs_rel"])["step"]
+    best = load_checkpoint(tmp_path / "checkpoints" / "best.pt")
+    assert best["state"]["global_step"] == best_step
+    assert best["state"]["best_validation"] == min(row["abs_rel"] for row in rows)
+    assert result.checkpoint.name == "last.pt"
+    assert load_checkpoint(result.checkpoint)["state"]["global_step"] == 5
+
+
+def test_validation_without_val_frames_is_a_config_error(synthetic_raw, tmp_path):
+    """The tiny data's val_files.txt is empty; a missing file is refused alike."""
+    config = tiny_config(synthetic_raw, tmp_path, "validation.every=1")
+    with pytest.raises(ValueError, match=r"validation.every is set but .*val_files.txt"):
+        Trainer(config)

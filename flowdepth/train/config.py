@@ -21,8 +21,11 @@ from pathlib import Path
 from typing import Any
 
 from ..data.images import FRAME_EXTENSIONS
+from ..evaluate.depth_metrics import DEPTH_METRIC_NAMES
 
 STAGE_NAMES = ("depth", "flow", "f2d")
+# The Eigen depth metrics validation can select best.pt by (a1..a3: higher is better).
+VALIDATION_METRICS = DEPTH_METRIC_NAMES
 VARIANTS = ("I", "II", "III", "IV", "V", "VI")
 
 
@@ -186,6 +189,21 @@ class LoggingConfig:
 
 
 @dataclass
+class ValidationConfig:
+    """Depth validation on ``splits/<split>/val_files.txt`` during training.
+
+    ``every``: steps between validations, which also run after each stage's last step (0: no
+    validation). ``max_images``: validation frames with ground truth scored each time (None:
+    all). ``metric``: the depth metric that picks ``checkpoints/best.pt`` (lower is better;
+    for ``a1``..``a3`` higher is).
+    """
+
+    every: int = 0
+    max_images: int | None = 50
+    metric: str = "abs_rel"
+
+
+@dataclass
 class TrainConfig:
     """Everything one training run needs; saved as ``config.json`` beside every run.
 
@@ -211,6 +229,7 @@ class TrainConfig:
     output_dir: str = "runs/train"
     log_every: int = 10
     logging: LoggingConfig = field(default_factory=LoggingConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
     checkpoint_every: int = 0
     resume: str | None = None
     progress: bool = True
@@ -295,6 +314,13 @@ def validate(config: TrainConfig) -> None:
         )
     if not 0.0 <= config.ema_decay < 1.0:
         raise ConfigError(f"ema_decay must be in [0, 1), got {config.ema_decay}")
+    if config.validation.every < 0:
+        raise ConfigError(f"validation.every must be >= 0, got {config.validation.every}")
+    if config.validation.metric not in VALIDATION_METRICS:
+        raise ConfigError(
+            f"validation.metric must be one of {', '.join(VALIDATION_METRICS)}, got "
+            f"{config.validation.metric!r}"
+        )
     if config.logging.image_every < 1:
         raise ConfigError(f"logging.image_every must be >= 1, got {config.logging.image_every}")
     if config.log_every < 1 or config.checkpoint_every < 0:

@@ -21,6 +21,7 @@ class TrainState:
     global_step: int = 0
     ema_updates: int = 0
     flow_steps: int = 0
+    best_validation: float | None = None  # the best validation.metric so far (best.pt's)
 
 
 @dataclass

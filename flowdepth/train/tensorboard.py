@@ -35,13 +35,13 @@ class TensorBoardLog:
         self.log_dir = Path(log_dir)
         self.writer = SummaryWriter(log_dir=str(self.log_dir))
 
-    def scalars(self, row: dict[str, Any]) -> None:
-        """Each number of a metrics row as ``train/<name>`` at ``row["step"]``."""
+    def scalars(self, row: dict[str, Any], group: str = "train") -> None:
+        """Each number of a metrics row as ``<group>/<name>`` at ``row["step"]``."""
         for name, value in row.items():
             if name in _NOT_SCALARS or not isinstance(value, (int, float)):
                 continue
             if math.isfinite(value):
-                self.writer.add_scalar(f"train/{name}", value, row["step"])
+                self.writer.add_scalar(f"{group}/{name}", value, row["step"])
 
     def panel(self, step: int, panel: np.ndarray) -> None:
         """An (H, W, 3) uint8 picture as the ``prediction`` image at ``step``."""

@@ -60,6 +60,7 @@ from .stages import (
 )
 from .state import NonFiniteLossError, TrainResult, TrainState, resolve_resume_path
 from .tensorboard import TensorBoardLog, training_panel
+from .validation import HIGHER_IS_BETTER, validate, validation_dataset
 
 # Spreads the sampler seeds of different stages apart (stage k, epoch e -> k * this + e).
 _STAGE_EPOCH_STRIDE = 100_003
@@ -158,6 +159,9 @@ class Trainer:
         self.run_dir = Path(config.output_dir)
         self.checkpoint_dir = self.run_dir / "checkpoints"
         self.metrics = MetricsLog(self.run_dir / "metrics.jsonl")
+        self.validation_log = MetricsLog(self.run_dir / "validation.jsonl")
+        self.validation_set = validation_dataset(config) if config.validation.every else None
+        self._validated_at: int | None = None
         self.tensorboard: TensorBoardLog | None = None
         if config.logging.tensorboard and self.context.is_main:
             self.tensorboard = TensorBoardLog(self.run_dir / "tensorboard")
@@ -185,6 +189,7 @@ class Trainer:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             self.config.save(self.run_dir / "config.json")
             self.metrics.truncate_after(self.state.global_step)
+            self.validation_log.truncate_after(self.state.global_step)
         result = TrainResult(self.run_dir, 0, 0, False, None)
         budget = math.inf if stop_after_steps is None else stop_after_steps
         while self.state.stage_index < len(self.config.stages):
@@ -219,6 +224,8 @@ class Trainer:
         if not finished:
             self._save("last.pt", optimizer)
             return False
+        if self.validation_set is not None and self._validated_at != self.state.global_step:
+            self._validate(plan, optimizer)  # each stage ends validated
         self._finish_stage(index, stage)
         return True
 
@@ -239,8 +246,7 @@ class Trainer:
             initial=self.state.stage_step,
             desc=f"stage {index + 1}/{len(self.config.stages)} {stage.name}",
             dynamic_ncols=True,
-            # None: tqdm's own rule, a bar only when stderr is a terminal
-            disable=None if self.context.is_main and self.config.progress else True,
+            disable=not (self.context.is_main and self.config.progress),
         )
         try:
             yield bar
@@ -277,6 +283,8 @@ class Trainer:
                     break
                 if len(result.losses) >= budget:
                     return False
+                if self._validation_due():  # before last.pt, so that holds the best so far
+                    self._validate(plan, optimizer)
                 every = self.config.checkpoint_every
                 if every and self.state.global_step % every == 0:
                     self._save("last.pt", optimizer)
@@ -292,6 +300,7 @@ class Trainer:
             global_step=self.state.global_step,
             ema_updates=self.state.ema_updates,
             flow_steps=self.state.flow_steps,
+            best_validation=self.state.best_validation,
         )
         stage_file = self._save(f"stage{index + 1}_{stage.name}.pt", None)
         if self.context.is_main:
@@ -424,6 +433,27 @@ class Trainer:
         if self.tensorboard is not None:
             self.tensorboard.scalars(row)
 
+    def _validation_due(self) -> bool:
+        every = self.config.validation.every
+        return bool(every) and self.state.global_step % every == 0
+
+    def _validate(self, plan: StagePlan, optimizer: torch.optim.Optimizer) -> None:
+        """Score the network on the validation split (every rank: the weights are the same
+        everywhere), log it, and save ``best.pt`` when it beats the best so far."""
+        options = self.config.validation
+        metrics = validate(self.model, self.validation_set, options.max_images)
+        self._validated_at = self.state.global_step
+        if self.context.is_main:
+            row = {"step": self.state.global_step, "stage": plan.name, **metrics}
+            self.validation_log.write(row)
+            if self.tensorboard is not None:
+                self.tensorboard.scalars(row, group="val")
+        value, best = metrics[options.metric], self.state.best_validation
+        higher_is_better = options.metric in HIGHER_IS_BETTER
+        if best is None or (value > best if higher_is_better else value < best):
+            self.state.best_validation = value
+            self._save("best.pt", optimizer, as_last=False)
+
     def _log_panel(self, batch: dict[str, Any]) -> None:
         """Every ``logging.image_every`` steps, the panel of the batch's first sample."""
         if self.tensorboard is None or self.state.global_step % self.config.logging.image_every:
@@ -431,8 +461,11 @@ class Trainer:
         panel = training_panel(self.model, batch, tuple(self.config.data.frame_offsets))
         self.tensorboard.panel(self.state.global_step, panel)
 
-    def _save(self, name: str, optimizer: torch.optim.Optimizer | None) -> Path:
-        """Write a checkpoint on rank 0 (every rank must call: RNG states are gathered)."""
+    def _save(
+        self, name: str, optimizer: torch.optim.Optimizer | None, *, as_last: bool = True
+    ) -> Path:
+        """Write a checkpoint on rank 0 (every rank must call: RNG states are gathered);
+        ``as_last``: it is the one a crash would resume from (``best.pt`` is not)."""
         broadcast_buffers(self.objective, self.context)
         rng = gather_objects(capture_rng_state(), self.context)
         generators = gather_objects(self.loss_generator.get_state(), self.context)
@@ -452,7 +485,8 @@ class Trainer:
                     "config": self.config.to_dict(),
                 },
             )
-        self.last_checkpoint = path
+        if as_last:
+            self.last_checkpoint = path
         return path
 
     def _resume(self, path: Path) -> None:
