@@ -127,6 +127,13 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         default="float32",
         help="bfloat16: autocast convolutions (about 2x faster on CPUs with AMX/AVX-512 BF16)",
     )
+    p.add_argument(
+        "--format",
+        choices=("files", "kitti"),
+        default="files",
+        help="files: PNG/.npy/.flo per pair; kitti: a KITTI 2015 folder's pairs in the "
+        "submission layout (flow/, disp_0/)",
+    )
     _add_device_option(p)
     p.set_defaults(func=_run_predict)
 
@@ -135,7 +142,14 @@ def _run_predict(args: argparse.Namespace) -> None:
     from .apps.predict import predict_paths
 
     _flush_denormals()
-    predict_paths(args.inputs, args.checkpoint, args.out, args.precision, device=args.device)
+    predict_paths(
+        args.inputs,
+        args.checkpoint,
+        args.out,
+        args.precision,
+        device=args.device,
+        output_format=args.format,
+    )
 
 
 def _add_params(sub: argparse._SubParsersAction) -> None:

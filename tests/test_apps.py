@@ -15,9 +15,11 @@ from flowdepth.apps.demo import DemoSettings, run_demo
 from flowdepth.apps.evaluation import evaluate_checkpoint
 from flowdepth.apps.predict import frame_pairs, predict_paths
 from flowdepth.cli import build_parser, main
-from flowdepth.data.flow_io import read_flo
+from flowdepth.data.flow_io import read_flo, read_kitti_depth
 from flowdepth.data.png import read_png
-from flowdepth.evaluate.runner import find_dataset_roots
+from flowdepth.evaluate import evaluate_kitti_flow_folder
+from flowdepth.evaluate.runner import evaluate_flow_split, find_dataset_roots
+from flowdepth.train.trained_model import load_trained_model
 from flowdepth.viz import save_png
 
 TINY = DemoSettings(
@@ -169,6 +171,32 @@ def test_device_option_runs_evaluate_and_predict_where_asked(demo_run, tmp_path,
         assert main([*command, "--device", "cuda"]) == 2
         error = capsys.readouterr().err.strip()
         assert error.count("\n") == 0 and "--device cuda: CUDA is not available" in error
+
+
+def test_predict_kitti_format_reads_back_as_the_evaluated_flow(demo_run, tmp_path):
+    """``--format kitti`` on a KITTI 2015 folder writes flow/ and disp_0/ with the devkit's
+    names; the project's folder evaluation of those files gives the runner's numbers (up to
+    the format's 1/64 px steps)."""
+    out, result = demo_run
+    training = out / "data" / "flow" / "training"
+    assert main(["predict", str(training), "--checkpoint", result["checkpoint"],
+                 "--out", str(tmp_path), "--format", "kitti"]) == 0  # fmt: skip
+    names = sorted(p.name for p in (training / "flow_occ").glob("*_10.png"))
+    assert sorted(p.name for p in (tmp_path / "flow").iterdir()) == names
+    assert sorted(p.name for p in (tmp_path / "disp_0").iterdir()) == names
+    disparity = read_kitti_depth(tmp_path / "disp_0" / names[0])
+    assert disparity.shape == read_png(training / "image_2" / names[0]).shape[:2]
+    assert (disparity > 0).all()
+    from_files = evaluate_kitti_flow_folder(tmp_path / "flow", training)
+    model, config = load_trained_model(result["checkpoint"])
+    size = config["data"]["height"], config["data"]["width"]
+    direct = evaluate_flow_split(model, training, *size)
+    assert from_files["epe"] == pytest.approx(direct["epe"], abs=0.01)
+    assert from_files["epe_noc"] == pytest.approx(direct["epe_noc"], abs=0.01)
+    with pytest.raises(ValueError, match="one KITTI 2015 folder"):
+        predict_paths(
+            [str(training), str(training)], result["checkpoint"], tmp_path, output_format="kitti"
+        )
 
 
 def test_find_dataset_roots_rejects_unknown_folder(tmp_path):

@@ -161,3 +161,9 @@ def write_kitti_depth(path: str | Path, depth: np.ndarray) -> None:
     good = np.isfinite(depth) & (depth > 0)
     coded = np.where(good, np.clip(np.rint(depth * KITTI_DEPTH_SCALE), 1, 65535), 0)
     write_png(path, coded.astype(np.uint16))
+
+
+def write_kitti_disparity(path: str | Path, disparity: np.ndarray) -> None:
+    """Write (H, W) disparity in pixels as a KITTI disparity PNG (``disp_0/``): the encoding
+    of the depth PNG, uint16 ``value / 256``, 0 = invalid."""
+    write_kitti_depth(path, disparity)
