@@ -152,6 +152,21 @@ def _run_predict(args: argparse.Namespace) -> None:
     )
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export", help="a checkpoint's network as a plain weights file (safetensors or .pt)"
+    )
+    p.add_argument("checkpoint", help="training checkpoint (e.g. runs/x/checkpoints/last.pt)")
+    p.add_argument("--out", required=True, help="weights file: .safetensors, .pt or .pth")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args: argparse.Namespace) -> None:
+    from .apps.export import export_weights
+
+    export_weights(args.checkpoint, args.out)
+
+
 def _add_params(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("params", help="parameter counts of variants I-VI beside the paper's")
     p.set_defaults(func=_run_params)
@@ -244,6 +259,7 @@ SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_train,
     _add_evaluate,
     _add_predict,
+    _add_export,
     _add_params,
     _add_ablation,
     _add_demo,

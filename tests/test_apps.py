@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,9 +21,11 @@ from flowdepth.data.flow_io import read_flo, read_kitti_depth
 from flowdepth.data.png import read_png
 from flowdepth.evaluate import evaluate_kitti_flow_folder
 from flowdepth.evaluate.runner import evaluate_flow_split, find_dataset_roots
+from flowdepth.models import FlowDepthNet
 from flowdepth.train.trained_model import load_trained_model
 from flowdepth.viz import save_png
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
 TINY = DemoSettings(
     height=64,
     width=128,
@@ -43,7 +47,16 @@ def demo_run(tmp_path_factory):
     return out, result
 
 
-SUBCOMMANDS = ("generate", "evaluate", "predict", "params", "ablation", "demo", "benchmark")
+SUBCOMMANDS = (
+    "generate",
+    "evaluate",
+    "predict",
+    "export",
+    "params",
+    "ablation",
+    "demo",
+    "benchmark",
+)
 
 
 @pytest.mark.parametrize("command", SUBCOMMANDS)
@@ -197,6 +210,44 @@ def test_predict_kitti_format_reads_back_as_the_evaluated_flow(demo_run, tmp_pat
         predict_paths(
             [str(training), str(training)], result["checkpoint"], tmp_path, output_format="kitti"
         )
+
+
+@pytest.mark.parametrize("suffix", [".safetensors", ".pt"])
+def test_exported_weights_load_into_the_same_network(demo_run, tmp_path, suffix):
+    """``flowdepth export`` writes weights + config without the training state;
+    ``FlowDepthNet.from_pretrained`` and ``torch.hub.load`` from the clone rebuild the network
+    that predicts what the checkpoint's does."""
+    out, result = demo_run
+    weights = tmp_path / f"weights{suffix}"
+    assert main(["export", result["checkpoint"], "--out", str(weights)]) == 0
+    trained, config = load_trained_model(result["checkpoint"])
+    loaded = FlowDepthNet.from_pretrained(str(weights))
+    hub = torch.hub.load(str(REPO_ROOT), "flowdepth", source="local", weights=str(weights))
+    assert loaded.config == dataclasses.replace(trained.config, pretrained_encoder_path=None)
+    image = torch.rand(1, 3, config["data"]["height"], config["data"]["width"])
+    with torch.inference_mode():
+        want = trained.predict(image, image.flip(-1))
+        for model in (loaded, hub):
+            got = model.predict(image, image.flip(-1))
+            torch.testing.assert_close(got.flow[0], want.flow[0], rtol=0, atol=0)
+            torch.testing.assert_close(got.disp_t[0], want.disp_t[0], rtol=0, atol=0)
+    # the network only: no pose network, optimiser or training state
+    assert weights.stat().st_size < Path(result["checkpoint"]).stat().st_size
+
+
+def test_plain_state_dicts_need_their_variant(demo_run, tmp_path):
+    out, result = demo_run
+    trained, config = load_trained_model(result["checkpoint"])
+    plain = tmp_path / "plain.pth"
+    torch.save(trained.state_dict(), plain)
+    with pytest.raises(ValueError, match="pass config="):
+        FlowDepthNet.from_pretrained(str(plain))
+    model = FlowDepthNet.from_pretrained(str(plain), config=trained.config)
+    torch.testing.assert_close(model.state_dict(), trained.state_dict())
+    with pytest.raises(ValueError, match="does not fit"):
+        FlowDepthNet.from_pretrained(str(plain), config="I")
+    with pytest.raises(ValueError, match="must end in"):
+        FlowDepthNet.from_pretrained(str(tmp_path / "w.bin"))
 
 
 def test_find_dataset_roots_rejects_unknown_folder(tmp_path):

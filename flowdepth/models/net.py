@@ -57,6 +57,23 @@ class FlowDepthNet(nn.Module):
     teacher alone runs (the student is dropped, as in the paper).
     """
 
+    @classmethod
+    def from_pretrained(
+        cls, path: str, config: ModelConfig | str | None = None, map_location="cpu"
+    ) -> FlowDepthNet:
+        """The network stored in a weights file (``.safetensors``, ``.pt``; see
+        :mod:`flowdepth.models.weights`), in eval mode; ``config`` (a :class:`ModelConfig` or
+        a variant name) for a plain state dict without one."""
+        from .weights import load_weights
+
+        return load_weights(path, config, map_location)
+
+    def save_pretrained(self, path: str) -> None:
+        """Write the weights and config to ``path`` (``.safetensors``, ``.pt`` or ``.pth``)."""
+        from .weights import save_weights
+
+        save_weights(self, path)
+
     def __init__(self, config: ModelConfig | None = None):
         super().__init__()
         self.config = config if config is not None else ModelConfig.variant("VI")

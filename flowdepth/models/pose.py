@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .encoder import ResnetEncoder
+from .encoder import ResnetEncoder, load_torchvision_resnet18
 from .layers import kaiming_init
 
 POSE_SCALE = 0.01  # monodepth2 scales the raw 6-DoF output by 0.01
@@ -53,9 +53,11 @@ class PoseNet(nn.Module):
         axisangle, translation: (B, 1, 1, 3) each.
     """
 
-    def __init__(self):
+    def __init__(self, pretrained_encoder_path: str | None = None):
         super().__init__()
         self.encoder = ResnetEncoder(num_input_images=2)
+        if pretrained_encoder_path is not None:  # conv1 repeated for the pair, as monodepth2
+            load_torchvision_resnet18(self.encoder, pretrained_encoder_path)
         self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1])
 
     def forward(

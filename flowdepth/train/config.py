@@ -165,6 +165,10 @@ class ModelOptions:
     (1.0: the mean-teacher ramp ``1 - 1/(n + 1)``), until ``TrainConfig.ema_decay`` caps it.
     ``min_depth`` / ``max_depth``: the range the sigmoid disparity maps to (monodepth2's
     options of the same names); training and evaluation both use it.
+    ``pretrained_encoder``: a local torchvision ResNet-18 ``state_dict`` file (e.g. the
+    ImageNet ``resnet18-f37072fd.pth``) that initialises the shared encoder (variant I: the depth
+    encoder) and the pose encoder, as monodepth2's ``--weights_init pretrained``; nothing is
+    downloaded. None: random initialisation.
     """
 
     d2f_input_norm: bool = True
@@ -173,6 +177,7 @@ class ModelOptions:
     ema_window: float = 0.1
     min_depth: float = 0.1
     max_depth: float = 100.0
+    pretrained_encoder: str | None = None
 
 
 @dataclass

@@ -25,7 +25,8 @@ def load_trained_model(
     stored = payload["config"]
     model_options = stored.get("model", {})
     missing = {k: v for k, v in OPTIONS_BEFORE_THEY_EXISTED.items() if k not in model_options}
-    stored = {**stored, "model": {**missing, **model_options}}
+    # the checkpoint holds the trained weights: no pretrained file is read (or needed) again
+    stored = {**stored, "model": {**missing, **model_options, "pretrained_encoder": None}}
     config = from_dict(stored)
     model, _ = build_networks(config)
     model.load_state_dict(payload["model"])

@@ -82,8 +82,9 @@ def build_networks(config: TrainConfig) -> tuple[nn.Module, nn.Module]:
         mask_activation=config.model.mask_activation,
         min_depth=config.model.min_depth,
         max_depth=config.model.max_depth,
+        pretrained_encoder_path=config.model.pretrained_encoder,
     )
-    return FlowDepthNet(model_config), PoseNet()
+    return FlowDepthNet(model_config), PoseNet(config.model.pretrained_encoder)
 
 
 def seed_everything(seed: int) -> None:
