@@ -12,13 +12,14 @@ from flowdepth.data import png
 from flowdepth.viz import (
     bubble_chart,
     error_map,
+    flow_legend,
     make_panel,
     mask_overlay,
     prediction_panel,
     save_png,
     to_uint8_image,
 )
-from flowdepth.viz.panels import KITTI_LOG_COLORS
+from flowdepth.viz.panels import KITTI_LOG_COLORS, disparity_scale, label_height
 
 BLUE_BEST = list(KITTI_LOG_COLORS[0][2])
 RED_WORST = list(KITTI_LOG_COLORS[-1][2])
@@ -42,8 +43,8 @@ def test_make_panel_side_by_side_layout():
 
 def test_make_panel_grid_labels_and_mixed_sizes():
     tiles = [_tile(0), _tile(0, 6, 10), np.zeros((10, 20), np.uint8)]  # the last one is grayscale
-    panel = make_panel(tiles, labels=["image", "depth", "flow"], columns=2, gap=2, label_scale=1)
-    strip = 7 + 2  # glyph height + padding at scale 1
+    panel = make_panel(tiles, labels=["image", "depth", "flow"], columns=2, gap=2, label_size=10)
+    strip = label_height(10)  # font size + padding
     assert panel.shape == (2 * (strip + 10) + 3 * 2, 2 * 20 + 3 * 2, 3)
     label_area = panel[2 : 2 + strip, 2:22]
     assert (label_area == 0).any() and (label_area == 255).any()  # black text on white
@@ -116,9 +117,44 @@ def test_prediction_panel_has_all_tiles():
         image, rng.uniform(0.1, 1, (16, 24)), flow, gt_flow=flow, masks=rng.random((2, 4, 6))
     )
     gap = 4
+    # default: tiles enlarged 16x to >= 256 px, then the flow key and the disparity scale
+    assert panel.shape[0] > 256 and panel.shape[1] > 6 * 24 * 16 + 256
+    bare = {"min_tile_height": 0, "legend": False}
+    panel = prediction_panel(
+        image,
+        rng.uniform(0.1, 1, (16, 24)),
+        flow,
+        gt_flow=flow,
+        masks=rng.random((2, 4, 6)),
+        **bare,
+    )
     assert panel.shape[1] == 6 * 24 + 7 * gap  # image | disparity | flow | GT flow | error | masks
-    short = prediction_panel(image, rng.uniform(0.1, 1, (16, 24)), flow)
+    short = prediction_panel(image, rng.uniform(0.1, 1, (16, 24)), flow, **bare)
     assert short.shape[1] == 3 * 24 + 4 * gap
+
+
+def test_prediction_panel_enlarges_small_tiles_and_adds_the_keys():
+    """A 64 px network input becomes a >= 256 px figure whose pixels are the input's, enlarged
+    by 4; the flow key and the disparity scale follow at the tiles' height, labelled."""
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 255, size=(64, 96, 3), dtype=np.uint8)
+    flow = rng.normal(size=(2, 64, 96)) * 3
+    panel = prediction_panel(image, rng.uniform(0.1, 1, (64, 96)), flow)
+    strip = label_height(max(12, 256 // 16))
+    gap = 4
+    tile = panel[gap + strip : gap + strip + 256, gap : gap + 384]
+    np.testing.assert_array_equal(tile, np.repeat(np.repeat(image, 4, axis=0), 4, axis=1))
+    key = panel[gap + strip : gap + strip + 256]
+    # cells are as wide as the widest tile (384): the key (256 wide) is centred in cell 3
+    left = 3 * (384 + gap) + gap + 64
+    wheel = key[:, left : left + 256]
+    np.testing.assert_array_equal(wheel, flow_legend(256))
+    labels = panel[gap : gap + strip]
+    assert (labels == 0).any()  # black label text
+    scale = disparity_scale(256)
+    assert scale.shape == (256, 85, 3)
+    top, bottom = scale[40:50].mean(), scale[200:210].mean()
+    assert top > bottom  # near (bright magma) at the top, far (dark) at the bottom
 
 
 def test_save_png_round_trip(tmp_path):

@@ -10,9 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from ..arrays import to_hw2
-from ._font import render_text
 from .colormaps import colorize
-from .flow_color import flow_to_color
+from .flow_color import flow_legend, flow_to_color
 
 # The KITTI devkit's log colormap (log_colormap.h): [low, high) of the normalised error
 # min(EPE / 3 px, EPE / (5 % of |gt|)) and its colour; below 1 is "correct" (blue shades).
@@ -155,18 +154,40 @@ def error_map(
     return out
 
 
-def _label_strip(text: str, width: int, scale: int) -> np.ndarray:
-    height = render_text("", scale).shape[0] + 2 * scale
-    ink = render_text(text, scale)
-    while ink.shape[1] > width and scale > 1:  # a long label over a narrow tile: smaller font
-        scale -= 1
-        ink = render_text(text, scale)
-    strip = np.full((height, width, 3), 255, np.uint8)
-    ink = ink[:, :width]
-    left = max((width - ink.shape[1]) // 2, 0)
-    top = (height - ink.shape[0]) // 2
-    strip[top : top + ink.shape[0], left : left + ink.shape[1]][ink] = 0
-    return strip
+def label_height(size: int) -> int:
+    """Height of the label strip above each tile for a ``size`` px font."""
+    return size + max(size // 2, 2)
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)  # Pillow's scalable font (FreeType builds)
+    except (TypeError, OSError, ImportError):
+        return ImageFont.load_default()
+
+
+def _label_strip(text: str, width: int, size: int) -> np.ndarray:
+    """Black ``text`` (Pillow's default font, not antialiased), centred on a white strip of
+    ``width`` x ``label_height(size)``; a label wider than the tile gets a smaller font."""
+    from PIL import Image, ImageDraw
+
+    height = label_height(size)
+    strip = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(strip)
+    draw.fontmode = "1"
+    font, box = _font(size), None
+    while True:
+        box = draw.textbbox((0, 0), text, font=font)
+        if box[2] - box[0] <= width or size <= 6:
+            break
+        size -= 1
+        font = _font(size)
+    left = (width - (box[2] - box[0])) // 2 - box[0]
+    top = (height - (box[3] - box[1])) // 2 - box[1]
+    draw.text((left, top), text, fill="black", font=font)
+    return np.asarray(strip, dtype=np.uint8).copy()
 
 
 def make_panel(
@@ -175,12 +196,12 @@ def make_panel(
     *,
     columns: int | None = None,
     gap: int = 4,
-    label_scale: int = 2,
+    label_size: int = 16,
 ) -> np.ndarray:
     """Lay tiles out side by side (one row by default) or in a grid of ``columns``, on white.
 
     Tiles of different sizes are centred in cells of the largest tile's size; each label is
-    drawn (5x7 bitmap font, upper case) in a strip above its tile.
+    drawn with Pillow's default font, ``label_size`` px, in a strip above its tile.
 
     Args:
         images: tiles, each (H, W, 3) uint8 (or what ``to_uint8_image`` accepts).
@@ -199,7 +220,7 @@ def make_panel(
         raise ValueError(f"columns must be >= 1, got {columns}")
     cell_h = max(t.shape[0] for t in tiles)
     cell_w = max(t.shape[1] for t in tiles)
-    strip_h = _label_strip("", 1, label_scale).shape[0] if labels is not None else 0
+    strip_h = label_height(label_size) if labels is not None else 0
     rows = -(-len(tiles) // columns)
     panel_h = rows * (strip_h + cell_h) + (rows + 1) * gap
     panel_w = columns * cell_w + (columns + 1) * gap
@@ -210,7 +231,7 @@ def make_panel(
         left = gap + col * (cell_w + gap)
         if labels is not None:
             panel[top : top + strip_h, left : left + cell_w] = _label_strip(
-                labels[index], cell_w, label_scale
+                labels[index], cell_w, label_size
             )
         y = top + strip_h + (cell_h - tile.shape[0]) // 2
         x = left + (cell_w - tile.shape[1]) // 2
@@ -227,10 +248,16 @@ def prediction_panel(
     *,
     masks: np.ndarray | torch.Tensor | None = None,
     columns: int | None = None,
+    min_tile_height: int = 256,
+    legend: bool = True,
 ) -> np.ndarray:
-    """The paper's figure row: image | disparity | flow [| GT flow | error] [| masks].
+    """The paper's figure row: image | disparity | flow [| GT flow | error] [| masks], and with
+    ``legend`` the flow colour key and the disparity scale.
 
-    Flow and GT flow share one colour scale (the GT's largest valid magnitude) so they compare.
+    Flow and GT flow share one colour scale (the GT's largest valid magnitude, else the
+    flow's) so they compare; the key's rim is that magnitude. Tiles lower than
+    ``min_tile_height`` are enlarged by a whole factor (nearest neighbour: the pixels stay
+    visible) so a small network input still gives a readable figure.
 
     Args:
         image: (H, W, 3) / (3, H, W), uint8 or float in [0, 1]; disp: (H, W) disparity
@@ -259,7 +286,34 @@ def prediction_panel(
     if masks is not None:
         tiles.append(mask_overlay(image, masks))
         labels.append("masks")
-    return make_panel(tiles, labels, columns=columns)
+    factor = -(-min_tile_height // tiles[0].shape[0]) if min_tile_height else 1
+    tiles = [_enlarge(tile, factor) for tile in tiles]
+    if legend:
+        height = tiles[0].shape[0]
+        radius = max_radius if max_radius else float(np.linalg.norm(to_hw2(flow), axis=-1).max())
+        tiles += [flow_legend(height), disparity_scale(height)]
+        labels += [f"flow key, rim {radius:.1f} px", "disparity"]
+    return make_panel(tiles, labels, columns=columns, label_size=max(12, tiles[0].shape[0] // 16))
+
+
+def _enlarge(tile: np.ndarray, factor: int) -> np.ndarray:
+    return tile if factor <= 1 else np.repeat(np.repeat(tile, factor, axis=0), factor, axis=1)
+
+
+def disparity_scale(height: int, width: int | None = None) -> np.ndarray:
+    """(height, width, 3) uint8 key of the disparity colours: near (large disparity) at the
+    top, far at the bottom, as :func:`colorize` maps them, with the two words on it."""
+    from PIL import Image, ImageDraw
+
+    width = width or max(height // 3, 24)
+    ramp = np.linspace(1.0, 0.0, height)[:, None].repeat(width, axis=1)
+    bar = Image.fromarray(colorize(ramp, percentile=None))
+    draw = ImageDraw.Draw(bar)
+    draw.fontmode = "1"
+    font = _font(max(10, width // 4))
+    draw.text((width // 2, 2), "near", fill="black", font=font, anchor="mt")
+    draw.text((width // 2, height - 2), "far", fill="white", font=font, anchor="mb")
+    return np.asarray(bar, dtype=np.uint8).copy()
 
 
 def save_png(path: str | Path, array: np.ndarray) -> Path:
