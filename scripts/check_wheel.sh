@@ -25,7 +25,7 @@ ls -l "$WORK/dist"
 echo "check_wheel: a fresh venv with torch==$TORCH_VERSION, then the wheel with --no-deps"
 "$PYTHON" -m venv "$WORK/venv"
 VENV_PY="$WORK/venv/bin/python"
-"$VENV_PY" -m pip install --quiet --disable-pip-version-check "torch==$TORCH_VERSION" numpy tqdm
+"$VENV_PY" -m pip install --quiet --disable-pip-version-check "torch==$TORCH_VERSION" numpy tqdm pillow safetensors
 "$VENV_PY" -m pip install --quiet --disable-pip-version-check --no-deps "$WORK"/dist/flowdepth-*.whl
 
 echo "check_wheel: the installed ops"
