@@ -59,3 +59,11 @@ def test_quiet_command_runs_without_a_bar(tmp_path, stderr, capsys):
     with pytest.raises(SystemExit):
         main(["check-data", str(tmp_path)])
     assert "files:" in terminal.getvalue()  # the same command draws its bar on a terminal
+
+
+def test_quiet_reaches_the_training_runs_of_demo_and_ablation(tmp_path, stderr):
+    from flowdepth.apps.demo import DemoSettings, train_config
+
+    assert train_config(DemoSettings(), tmp_path, tmp_path / "run", None).progress
+    progress.set_progress(False)
+    assert not train_config(DemoSettings(), tmp_path, tmp_path / "run", None).progress

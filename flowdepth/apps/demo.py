@@ -20,6 +20,7 @@ from ..data.synthetic import SyntheticConfig, generate_dataset
 from ..evaluate import format_table, write_json
 from ..evaluate.runner import evaluate_model, find_dataset_roots
 from ..inference import network_input
+from ..progress import progress_enabled
 from ..viz import prediction_panel, save_png
 
 
@@ -78,6 +79,7 @@ def train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads:
         threads=threads,
         output_dir=str(run_dir),
         log_every=10,
+        progress=progress_enabled(),  # flowdepth --quiet turns the trainer's bar off too
     )
 
 
