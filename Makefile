@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.flowdepth-installed
-EXTRAS ?= test,triton,tensorboard
+EXTRAS ?= test,triton,tensorboard,viz
 
 .PHONY: install demo test test-fast bench asan-test package-check lint clean
 
