@@ -21,7 +21,7 @@ from ..progress import progress_bar
 from .calib import read_calib_file
 from .errors import DataFormatError
 from .flow_io import read_flo, read_kitti_depth, read_kitti_flow
-from .images import FRAME_EXTENSIONS, JPEG_SUFFIXES, read_image
+from .images import FRAME_EXTENSIONS, JPEG_SUFFIXES, find_frame, read_image
 from .kitti import load_gt_depths
 from .png import read_png
 from .splits import SIDES, read_split
@@ -132,10 +132,9 @@ def _check_split(split_file: Path, data_root: Path, problems: list[Problem]) -> 
     for number, (folder, frame, side) in enumerate(entries, start=1):
         for offset in offsets:
             stem = data_root / folder / f"image_0{SIDES[side]}" / "data" / f"{frame + offset:010d}"
-            paths = [stem.with_name(stem.name + extension) for extension in FRAME_EXTENSIONS]
-            if any(path.is_file() for path in paths):
+            if find_frame(stem) is not None:
                 continue
-            path = paths[0]
+            path = stem.with_name(stem.name + FRAME_EXTENSIONS[0])
             if path not in missing:
                 missing.add(path)
                 problems.append(

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataFormatError, require_file
-from .png import decode_png, to_rgb8
+from .png import PNG_SIGNATURE, decode_png, to_rgb8
 from .ppm import decode_ppm
 
 JPEG_SUFFIXES = (".jpg", ".jpeg")
@@ -21,7 +21,6 @@ PPM_SUFFIXES = (".ppm", ".pgm", ".pnm")
 #: what a KITTI-raw ``image_0{2,3}/data`` folder may hold, in the order auto-detection tries
 FRAME_EXTENSIONS = (".png", ".jpg", ".jpeg")
 IMAGE_SUFFIXES = (".png", *JPEG_SUFFIXES, *PPM_SUFFIXES)
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_BIT_DEPTH_OFFSET = 24  # signature (8) + IHDR length and type (8) + width, height (8)
 
 
@@ -44,9 +43,18 @@ def read_image(path: str | Path) -> np.ndarray:
     )
 
 
+def find_frame(stem: Path) -> Path | None:
+    """The file ``stem`` + the first of ``FRAME_EXTENSIONS`` that exists, or None."""
+    for extension in FRAME_EXTENSIONS:
+        path = stem.with_name(stem.name + extension)
+        if path.is_file():
+            return path
+    return None
+
+
 def _png_bit_depth(data: bytes) -> int | None:
     """The IHDR bit depth of PNG bytes, or None when they do not start like a PNG."""
-    if not data.startswith(_PNG_SIGNATURE) or len(data) <= _PNG_BIT_DEPTH_OFFSET:
+    if not data.startswith(PNG_SIGNATURE) or len(data) <= _PNG_BIT_DEPTH_OFFSET:
         return None
     return data[_PNG_BIT_DEPTH_OFFSET]
 

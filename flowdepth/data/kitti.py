@@ -28,7 +28,7 @@ from .augment import ColorJitter
 from .calib import read_rectified_intrinsics
 from .errors import DataFormatError, require_file
 from .flow_io import read_kitti_depth, read_kitti_flow
-from .images import FRAME_EXTENSIONS, read_image
+from .images import FRAME_EXTENSIONS, find_frame, read_image
 from .png import read_png
 from .splits import SIDES, read_split
 from .velodyne import generate_depth_map
@@ -161,10 +161,8 @@ class KittiRawDataset(Dataset):
             return FRAME_EXTENSIONS[0]
         folder, frame_index, side = self.entries[0]
         stem = self.data_root / folder / f"image_0{SIDES[side]}" / "data" / f"{frame_index:010d}"
-        for extension in FRAME_EXTENSIONS:
-            if stem.with_name(stem.name + extension).is_file():
-                return extension
-        return FRAME_EXTENSIONS[0]
+        found = find_frame(stem)
+        return FRAME_EXTENSIONS[0] if found is None else found.suffix
 
     def depth_path(self, folder: str, frame_index: int, side: str) -> Path:
         return (
