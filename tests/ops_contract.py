@@ -177,6 +177,43 @@ class OpContract:
             flowdepth_ops.backward_warp, reference.backward_warp, (x, flow)
         )
 
+    def test_backward_warp_border_piles_every_sample_on_one_pixel(self):
+        """Border padding with a flow far out of the image sends every sample to a corner
+        pixel (early training does this): one source pixel receives all H*W targets."""
+        torch.manual_seed(9)
+        height, width = 9, 11
+        flow = torch.full((1, 2, height, width), -50.0) + 0.3 * torch.rand(1, 2, height, width)
+        flow[:, :, :2] = torch.rand(1, 2, 2, width) * 3  # a few ordinary samples too
+        flow = flow.to(self.device).requires_grad_()
+        x = self.randn(1, 3, height, width)
+        assert_same_values_and_gradients(
+            flowdepth_ops.backward_warp, reference.backward_warp, (x, flow, "border")
+        )
+
+    @pytest.mark.parametrize("padding_mode", PADDING_MODES)
+    def test_backward_warp_nan_flow_is_nan_like_the_reference(self, padding_mode):
+        """A NaN flow makes its pixel's warp NaN (a diverging run stays visible), reads and
+        receives nothing (no image gradient from it) and gets a zero flow gradient; an
+        infinite flow is clamped to the border or reads zeros, as in grid_sample."""
+        torch.manual_seed(15)
+        flow = torch.randn(1, 2, 5, 6) * 2
+        flow[0, 0, 1, 2] = flow[0, 1, 3, 4] = float("nan")
+        flow[0, 0, 2, 5], flow[0, 1, 4, 0] = float("inf"), float("-inf")
+        flow = flow.to(self.device).requires_grad_()
+        x = self.randn(1, 3, 5, 6)
+        fast = flowdepth_ops.backward_warp(x, flow, padding_mode)
+        expected = reference.backward_warp(x, flow, padding_mode)
+        assert fast[0, :, 1, 2].isnan().all() and fast[0, :, 3, 4].isnan().all()
+        torch.testing.assert_close(fast, expected, equal_nan=True)
+        cotangent = torch.randn_like(expected)
+        fast_grads = torch.autograd.grad(fast, (x, flow), cotangent)
+        expected_grads = torch.autograd.grad(expected, (x, flow), cotangent)
+        for got, want in zip(fast_grads, expected_grads, strict=True):
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(
+            flowdepth_ops.backward_warp_mask(flow), reference.backward_warp_mask(flow.detach())
+        )
+
     @pytest.mark.parametrize("shape", [(1, 2, 1, 6), (1, 2, 4, 1)], ids=str)
     @pytest.mark.parametrize("padding_mode", PADDING_MODES)
     def test_backward_warp_size_one_dimension(self, shape, padding_mode):

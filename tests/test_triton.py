@@ -21,6 +21,7 @@ import pytest
 import torch
 from ops_contract import OpContract
 
+import flowdepth_ops
 from flowdepth_ops import _dispatch, reference
 
 CUDA = torch.cuda.is_available()
@@ -151,6 +152,174 @@ def test_half_precision_keeps_dtype_and_accumulates_in_float32(backend, dtype):
     mask = backend.backward_warp_mask(large)
     assert mask.dtype == dtype
     torch.testing.assert_close(mask.float(), reference.backward_warp_mask(large.float()))
+
+
+@pytest.fixture
+def launches(backend, monkeypatch):
+    """Every kernel launch of the test, as (kernel name, grid, args, constexprs, the
+    autotuner's config kwargs or [{}])."""
+    from flowdepth_ops.triton import _runtime
+
+    recorded = []
+    real = _runtime.wrap_triton
+
+    def recording(kernel):
+        launcher = real(kernel)
+
+        class Recorder:
+            def __getitem__(self, grid):
+                def run(*args, **meta):
+                    configs = [c.kwargs for c in getattr(kernel, "configs", [])] or [{}]
+                    recorded.append((_runtime.kernel_name(kernel), grid, args, meta, configs))
+                    return launcher[grid](*args, **meta)
+
+                return run
+
+        return Recorder()
+
+    monkeypatch.setattr(_runtime, "wrap_triton", recording)
+    return recorded
+
+
+def _every_op_forward_and_backward():
+    torch.manual_seed(21)
+    f1, f2, x = _randn(1, 3, 4, 5), _randn(1, 3, 4, 5), _randn(1, 2, 4, 5, dtype=torch.float64)
+    flow = _randn(1, 2, 4, 5, scale=2.0)
+    masks = torch.rand(1, 2, 4, 5, device=DEVICE, requires_grad=True)
+    outputs = [
+        flowdepth_ops.correlation(f1, f2, 1),
+        flowdepth_ops.dual_head_correlation(f1, masks, f2, masks, 1),
+        flowdepth_ops.correlation(x, x, 1, 2),
+        flowdepth_ops.backward_warp(f1, flow, "border"),
+        flowdepth_ops.backward_warp_mask(flow),
+        flowdepth_ops.dual_head_product(f1, masks),
+    ]
+    sum(out.double().sum() for out in outputs).backward()
+
+
+def test_no_launch_passes_a_python_float(launches, monkeypatch):
+    """A compiled kernel types a Python float argument as float32 (the interpreter keeps it
+    float64), so a float64 cost volume scaled by ``1.0 / C`` was rounded through float32: no
+    launch may pass one."""
+    monkeypatch.setenv(_dispatch.ENV_VAR, "triton")
+    _every_op_forward_and_backward()
+    assert len({name for name, *_ in launches}) >= 7
+    for name, _, args, _, _ in launches:
+        floats = [a for a in args if isinstance(a, float)]
+        assert not floats, f"{name} got the Python floats {floats}"
+
+
+def test_every_launch_grid_is_checked_against_cuda_limits(launches, monkeypatch):
+    """The grids the launcher hands triton pass through ``check_grid`` (axis y, z <= 65535)."""
+    from flowdepth_ops.triton import _runtime
+
+    monkeypatch.setenv(_dispatch.ENV_VAR, "triton")
+    _every_op_forward_and_backward()
+    for name, grid, _, meta, configs in launches:
+        for config in configs:
+            sizes = grid({**meta, **config}) if callable(grid) else grid
+            assert _runtime.check_grid(name, sizes) == tuple(sizes)
+    with pytest.raises(ValueError, match="grid axis y has 70000 programs"):
+        _runtime.check_grid("kernel", (4, 70000, 1))
+
+
+@pytest.mark.parametrize(
+    ("batch", "channels", "height", "width", "max_displacement"),
+    [(2, 480, 1100, 1600, 4), (1, 64, 1599, 256, 20), (8, 565, 2160, 3840, 4)],
+    ids=["tall-wide-features", "max-displacement-20", "4k"],
+)
+def test_correlation_grids_fit_cuda_limits_at_large_shapes(
+    backend, batch, channels, height, width, max_displacement
+):
+    """Rows times displacement (or channel) blocks used to be grid axis y: H = 1100 with
+    C >= 480, or max_displacement 20 with H >= 1599, passed 65535 and the launch failed."""
+    from flowdepth_ops.triton import _correlation
+    from flowdepth_ops.triton._runtime import check_grid
+
+    dd = (2 * max_displacement + 1) ** 2
+    block_j = _correlation.displacement_block(dd)
+    for block_w in (16, 32, 64, 128):
+        for block_c in (8, 16, 32):
+            forward = _correlation.forward_grid(
+                {"BLOCK_W": block_w, "BLOCK_J": block_j}, batch, height, width, max_displacement
+            )
+            backward = _correlation.backward_grid(
+                {"BLOCK_W": block_w, "BLOCK_C": block_c}, batch, channels, height, width
+            )
+            check_grid("forward", forward)
+            check_grid("backward", backward)
+
+
+@pytest.mark.parametrize(("size", "block"), [(1, 1), (9, 4), (25, 16), (49, 8), (81, 8), (441, 16)])
+def test_displacement_block_fits_the_displacement_count(backend, size, block):
+    """D = 9 used a dx-only block of 16 rows, 7 of them masked; now at most block - 1 of all
+    D*D rows are padding, and fewer blocks mean fewer reads of f1."""
+    from flowdepth_ops.triton._correlation import displacement_block
+
+    assert displacement_block(size) == block
+
+
+def test_autotune_keys_bucket_the_image_size(backend):
+    """A new resolution must not re-tune every kernel: the keys hold size classes, not the
+    exact width or height."""
+    from flowdepth_ops.triton import _correlation_kernels, _runtime, _warp_kernels
+
+    kernels = [
+        _correlation_kernels.correlation_forward_kernel,
+        _correlation_kernels.correlation_backward_kernel,
+        _warp_kernels.warp_forward_kernel,
+        _warp_kernels.warp_grad_flow_kernel,
+    ]
+    for kernel in kernels:
+        assert not {"H", "W"} & set(kernel.keys), kernel.keys
+    assert _runtime.size_class(200) == _runtime.size_class(256) == 256
+
+
+def test_launch_makes_the_tensors_device_current(launches, monkeypatch):
+    """Triton launches on the current CUDA device: tensors on cuda:1 while cuda:0 is current
+    would be read from the wrong device. Each launch enters its tensors' device."""
+    from flowdepth_ops.triton import _runtime
+
+    entered = []
+    real_guard = _runtime.device_guard
+
+    def guard(device):
+        entered.append(device)
+        return _runtime.contextlib.nullcontext()
+
+    monkeypatch.setattr(_runtime, "device_guard", guard)
+    monkeypatch.setenv(_dispatch.ENV_VAR, "triton")
+    _every_op_forward_and_backward()
+    assert len(entered) == len(launches) and all(d.type == DEVICE for d in entered)
+    cuda_guard = real_guard(torch.device("cuda", 1))
+    assert isinstance(cuda_guard, torch.cuda.device) and cuda_guard.idx == 1
+
+
+def test_border_pile_up_is_summed_in_short_pieces(launches, monkeypatch):
+    """Every sample clamped to one corner pixel gives that pixel a list of H*W entries; no
+    program may loop over more than LIST_PIECE of them (the rest go through partial sums), the
+    keys are int32, and the result still matches the reference bit for bit across runs."""
+    from flowdepth_ops.triton import _warp
+
+    monkeypatch.setattr(_warp, "LIST_PIECE", 4)  # several levels at a size the interpreter runs
+    monkeypatch.setenv(_dispatch.ENV_VAR, "triton")
+    torch.manual_seed(22)
+    x = _randn(2, 3, 7, 9)
+    flow = (torch.full((2, 2, 7, 9), -40.0) + torch.rand(2, 2, 7, 9)).to(DEVICE)
+    cotangent = torch.randn(2, 3, 7, 9, device=DEVICE)
+    (grad,) = torch.autograd.grad(flowdepth_ops.backward_warp(x, flow, "border"), x, cotangent)
+    twin = x.detach().requires_grad_()
+    (want,) = torch.autograd.grad(reference.backward_warp(twin, flow, "border"), twin, cotangent)
+    torch.testing.assert_close(grad, want, atol=1e-5, rtol=1e-4)
+    sums = [args for name, _, args, *_ in launches if name == "range_sum_kernel"]
+    assert len(sums) >= 5  # first pieces and later pieces over three levels (63 -> 16 -> 4)
+    for args in sums:
+        start, end = args[3], args[4]
+        assert int((end - start).max()) <= 4
+    corner_keys = [args[1] for name, _, args, *_ in launches if name == "warp_corner_kernel"]
+    assert corner_keys and all(keys.dtype == torch.int32 for keys in corner_keys)
+    (again,) = torch.autograd.grad(flowdepth_ops.backward_warp(x, flow, "border"), x, cotangent)
+    assert torch.equal(grad, again)
 
 
 @pytest.mark.slow

@@ -34,6 +34,7 @@ def _variants(quick: bool):
     from . import _correlation_kernels as corr
     from . import _dual_head as dual
     from . import _warp_kernels as warp
+    from ._correlation import displacement_block
 
     dtypes = ["fp32", "bf16"] if quick else list(DTYPES)
     ones = [False, True]  # sizes of 1 arrive as constexpr 1
@@ -46,7 +47,7 @@ def _variants(quick: bool):
 
     for dtype, one in itertools.product(dtypes, ones):
         tag = f"{dtype}{' size-1' if one else ''}"
-        ints = scalars(("C", "K", "H", "W"), one)
+        ints = scalars(("C", "K", "H", "W", "W_CLASS"), one)
         for md, dil, dual_mode, store in [
             (4, 1, False, False),
             (0, 1, False, False),
@@ -57,14 +58,14 @@ def _variants(quick: bool):
                 f"correlation_forward {tag} md={md} dil={dil} dual={dual_mode} store={store}",
                 corr.correlation_forward_kernel,
                 dict.fromkeys(("f1", "f2", "m1", "m2", "out", "factor_f", "factor_m"), dtype),
-                {**ints, "inv_c": ("fp32", None), "inv_k": ("fp32", None)},
+                ints,
                 {
                     "MAX_DISP": md,
                     "DILATION": dil,
                     "DUAL": dual_mode,
                     "STORE_FACTORS": store,
                     "ACC": acc(dtype),
-                    "BLOCK_J": triton_next_pow2(2 * md + 1),
+                    "BLOCK_J": displacement_block((2 * md + 1) ** 2),
                 },
             )
         for second, scaled in itertools.product((False, True), (False, True)):
@@ -72,7 +73,7 @@ def _variants(quick: bool):
                 f"correlation_backward {tag} second={second} scaled={scaled}",
                 corr.correlation_backward_kernel,
                 dict.fromkeys(("grad_out", "scale", "other", "grad_in"), dtype),
-                {**scalars(("C", "H", "W"), one), "inv_c": ("fp32", None)},
+                scalars(("C", "H", "W", "W_CLASS"), one),
                 {
                     "MAX_DISP": 4,
                     "DILATION": 1,
@@ -88,36 +89,48 @@ def _variants(quick: bool):
                 f"warp_forward {tag} border={border}",
                 warp.warp_forward_kernel,
                 dict.fromkeys(("x", "flow", "out"), dtype),
-                scalars(("C", "H", "W"), one),
+                scalars(("C", "H", "W", "HW_CLASS"), one),
                 pixel,
             )
             yield (
                 f"warp_grad_flow {tag} border={border}",
                 warp.warp_grad_flow_kernel,
                 dict.fromkeys(("grad_out", "x", "flow", "grad_flow"), dtype),
-                scalars(("C", "H", "W"), one),
+                scalars(("C", "H", "W", "HW_CLASS"), one),
                 pixel,
             )
             yield (
                 f"warp_corner {tag} border={border}",
                 warp.warp_corner_kernel,
-                {"flow": dtype, "keys": "i64", "weights": weights},
+                {"flow": dtype, "keys": "i32", "weights": weights},
                 {**scalars(("H", "W", "sentinel"), one)},
                 {**pixel, "BLOCK_P": 256},
             )
-        yield (
-            f"warp_grad_x {tag}",
-            warp.warp_grad_x_kernel,
-            {
-                "grad_out": dtype,
-                "order": "i64",
-                "weights": weights,
-                "starts": "i64",
-                "grad_x": dtype,
-            },
-            scalars(("C", "hw", "total"), one),
-            {"ACC": acc(dtype), "BLOCK_Q": 64, "BLOCK_C": 16},
-        )
+        for gather, to_image, accumulate in [(True, True, False), (True, False, False)] + [
+            (False, True, True),
+            (False, False, False),
+        ]:
+            yield (
+                f"range_sum {tag} gather={gather} image={to_image} accumulate={accumulate}",
+                warp.range_sum_kernel,
+                {
+                    "values": dtype if gather else weights,
+                    "order": "i64",
+                    "weights": weights,
+                    "range_start": "i64",
+                    "range_end": "i64",
+                    "dest": weights,
+                },
+                scalars(("R", "C", "hw"), one),
+                {
+                    "GATHER": gather,
+                    "TO_IMAGE": to_image,
+                    "ACCUMULATE": accumulate,
+                    "ACC": acc(dtype),
+                    "BLOCK_R": 64,
+                    "BLOCK_C": 16,
+                },
+            )
         yield (
             f"warp_mask {tag}",
             warp.warp_mask_kernel,
@@ -140,12 +153,6 @@ def _variants(quick: bool):
                 scalars(("C", "K", "hw"), one),
                 {"FOR_MASKS": for_masks, "ACC": acc(dtype), "BLOCK_P": 256},
             )
-
-
-def triton_next_pow2(n: int) -> int:
-    import triton
-
-    return triton.next_power_of_2(n)
 
 
 def _resource_usage(cubin: bytes) -> str:

@@ -18,7 +18,28 @@ import triton
 
 from .._autograd import register_autograd
 from ._correlation_kernels import correlation_backward_kernel, correlation_forward_kernel
-from ._runtime import accumulator_dtype, kernel_op, launch, next_power_of_2
+from ._runtime import accumulator_dtype, check_plane, kernel_op, launch, size_class
+
+
+def displacement_block(displacements: int) -> int:
+    """Displacement rows per forward program for D*D = ``displacements``: the block that
+    minimises padded rows plus one f1 read per block (D = 9 -> 8: 88 rows in 11 blocks, where
+    a block of 16 wastes 15 and a dx-only block of next_pow2(D) = 16 wasted 7 of every 16)."""
+    blocks = (1, 2, 4, 8, 16)
+    return min(reversed(blocks), key=lambda b: triton.cdiv(displacements, b) * (b + 1))
+
+
+def forward_grid(meta, batch: int, height: int, width: int, max_displacement: int):
+    """Forward programs: (column blocks * rows * displacement blocks, batch)."""
+    dd = (2 * max_displacement + 1) ** 2
+    blocks = triton.cdiv(width, meta["BLOCK_W"]) * height * triton.cdiv(dd, meta["BLOCK_J"])
+    return (blocks, batch)
+
+
+def backward_grid(meta, batch: int, channels: int, height: int, width: int):
+    """Backward gather programs: (column blocks * rows * channel blocks, batch)."""
+    blocks = triton.cdiv(width, meta["BLOCK_W"]) * height * triton.cdiv(channels, meta["BLOCK_C"])
+    return (blocks, batch)
 
 
 def _forward(
@@ -50,12 +71,10 @@ def _forward(
         out.zero_()
         return (out, out.clone()) if store_factors else out
 
-    def grid(meta):
-        return (triton.cdiv(width, meta["BLOCK_W"]), height * size, batch)
-
+    check_plane(height, width)
     launch(
         correlation_forward_kernel,
-        grid,
+        lambda meta: forward_grid(meta, batch, height, width, max_displacement),
         f1,
         f2,
         m1,
@@ -67,14 +86,13 @@ def _forward(
         heads,
         height,
         width,
-        1.0 / channels,
-        1.0 / heads,
+        size_class(width),
         MAX_DISP=max_displacement,
         DILATION=dilation_patch,
         DUAL=dual,
         STORE_FACTORS=store_factors,
         ACC=accumulator_dtype(f1.dtype),
-        BLOCK_J=next_power_of_2(size),
+        BLOCK_J=displacement_block(size * size),
     )
     return (factor_f, factor_m) if store_factors else out
 
@@ -93,16 +111,10 @@ def _gather_backward(
     if grad_in.numel() == 0:
         return grad_in
 
-    def grid(meta):
-        return (
-            triton.cdiv(width, meta["BLOCK_W"]),
-            height * triton.cdiv(channels, meta["BLOCK_C"]),
-            batch,
-        )
-
+    check_plane(height, width)
     launch(
         correlation_backward_kernel,
-        grid,
+        lambda meta: backward_grid(meta, batch, channels, height, width),
         grad,
         grad if scale is None else scale,
         other,
@@ -110,7 +122,7 @@ def _gather_backward(
         channels,
         height,
         width,
-        1.0 / channels,
+        size_class(width),
         MAX_DISP=max_displacement,
         DILATION=dilation_patch,
         FOR_SECOND=for_second,

@@ -2,6 +2,12 @@
 
 Layout: every tensor is contiguous NCHW; a displacement index ``ij = i * D + j`` has
 ``dy = (i - MAX_DISP) * DILATION`` and ``dx = (j - MAX_DISP) * DILATION``.
+
+Indexing that must not wrap: a channel plane has H*W < 2**31 elements (the launcher checks),
+but C*H*W or D*D*H*W may not, so every kernel walks its channel and displacement planes by
+advancing 64-bit pointers, never by an int32 product ``c * H * W``. The scale 1/C is applied
+as a division in the accumulator's dtype: a Python float argument would arrive as float32 in a
+compiled kernel and round a float64 cost volume.
 """
 
 from __future__ import annotations
@@ -11,9 +17,11 @@ import triton.language as tl
 
 from ._runtime import autotune_configs
 
-# Forward: one program per (block of BLOCK_W columns, row y and displacement row i, batch b).
-# It keeps a (BLOCK_J, BLOCK_W) accumulator holding every dx of that dy, so f1 is read once per
-# (i, c) and the overlapping f2 windows hit L1. Small W (coarse PWC levels) wants few warps.
+# Forward: one program per (block of BLOCK_W columns, row y, block of BLOCK_J displacements,
+# batch b), the three folded into grid axis 0. Displacements are flattened (ij = i*D + j), so a
+# block wastes at most BLOCK_J - 1 of D*D rows (a dx-only block padded D = 9 to 16). f1 is read
+# once per (block, c) and the shifted f2 windows overlap in L1. BLOCK_J is chosen on the host
+# for D (``displacement_block``); small W (coarse PWC levels) wants few warps.
 _FORWARD_CONFIGS = autotune_configs(
     [
         {"BLOCK_W": 32, "num_warps": 2},
@@ -23,7 +31,7 @@ _FORWARD_CONFIGS = autotune_configs(
     interpreter_config={"BLOCK_W": 16, "num_warps": 1},
 )
 
-# Backward gather: one program per (block of BLOCK_W columns, row y and channel block, batch).
+# Backward gather: one program per (block of BLOCK_W columns, row y, channel block; batch).
 _BACKWARD_CONFIGS = autotune_configs(
     [
         {"BLOCK_W": 32, "BLOCK_C": 32, "num_warps": 4},
@@ -34,7 +42,7 @@ _BACKWARD_CONFIGS = autotune_configs(
 )
 
 
-@triton.autotune(configs=_FORWARD_CONFIGS, key=["C", "K", "W", "MAX_DISP"])
+@triton.autotune(configs=_FORWARD_CONFIGS, key=["C", "K", "W_CLASS", "MAX_DISP"])
 @triton.jit
 def correlation_forward_kernel(
     f1,
@@ -48,8 +56,7 @@ def correlation_forward_kernel(
     K,
     H,
     W,
-    inv_c,
-    inv_k,
+    W_CLASS,
     MAX_DISP: tl.constexpr,
     DILATION: tl.constexpr,
     DUAL: tl.constexpr,
@@ -58,49 +65,60 @@ def correlation_forward_kernel(
     BLOCK_J: tl.constexpr,
     BLOCK_W: tl.constexpr,
 ):
-    """out[b, i*D+j, y, x] = inv_c * sum_c f1[b,c,y,x] * f2[b,c,y+dy,x+dx]  (f: (B, C, H, W)).
+    """out[b, i*D+j, y, x] = sum_c f1[b,c,y,x] * f2[b,c,y+dy,x+dx] / C  (f: (B, C, H, W)).
 
     DUAL: the fused dual-head form, also correlating the masks m1, m2 (B, K, H, W) and writing
     ``corr_f * corr_m``; STORE_FACTORS writes the two factors (for the backward) instead.
+    W_CLASS (the power of two above W) is only the autotuner's key: one tuning per size class.
+    Grid: (column blocks * H * displacement blocks, B).
     """
     D: tl.constexpr = 2 * MAX_DISP + 1
-    pid_x = tl.program_id(0)
-    pid_yi = tl.program_id(1)
-    b = tl.program_id(2).to(tl.int64)
-    y = pid_yi // D
-    i = pid_yi % D
+    DD: tl.constexpr = D * D
+    J_BLOCKS: tl.constexpr = (DD + BLOCK_J - 1) // BLOCK_J
+    pid = tl.program_id(0)
+    b = tl.program_id(1).to(tl.int64)
+    x_blocks = tl.cdiv(W, BLOCK_W)
+    pid_x = pid % x_blocks
+    rest = pid // x_blocks
+    pid_j = rest % J_BLOCKS
+    y = rest // J_BLOCKS
     hw = H * W
 
     xs = pid_x * BLOCK_W + tl.arange(0, BLOCK_W)
-    js = tl.arange(0, BLOCK_J)
-    dx = (js - MAX_DISP) * DILATION
-    y2 = y + (i - MAX_DISP) * DILATION
-    x2 = xs[None, :] + dx[:, None]
+    ijs = pid_j * BLOCK_J + tl.arange(0, BLOCK_J)
+    j_ok = ijs < DD
+    y2 = y + (ijs // D - MAX_DISP) * DILATION
+    x2 = xs[None, :] + ((ijs % D - MAX_DISP) * DILATION)[:, None]
     col_ok = xs < W
-    # The row test is a scalar: broadcast it explicitly (the interpreter needs it).
-    row_ok = tl.full([BLOCK_J, BLOCK_W], 1, tl.int1) & (y2 >= 0) & (y2 < H)
-    valid = row_ok & (js[:, None] < D) & (x2 >= 0) & (x2 < W) & col_ok[None, :]
+    row_ok = j_ok & (y2 >= 0) & (y2 < H)
+    valid = row_ok[:, None] & (x2 >= 0) & (x2 < W) & col_ok[None, :]
     at_p = y * W + xs
-    at_shifted = y2 * W + x2
+    at_shifted = y2[:, None] * W + x2
 
     acc_f = tl.zeros([BLOCK_J, BLOCK_W], dtype=ACC)
-    f_base = b * C * hw
-    for c in range(C):
-        a = tl.load(f1 + f_base + c * hw + at_p, mask=col_ok, other=0.0).to(ACC)
-        s = tl.load(f2 + f_base + c * hw + at_shifted, mask=valid, other=0.0).to(ACC)
+    f1_plane = f1 + b * C * hw
+    f2_plane = f2 + b * C * hw
+    for _ in range(C):
+        a = tl.load(f1_plane + at_p, mask=col_ok, other=0.0).to(ACC)
+        s = tl.load(f2_plane + at_shifted, mask=valid, other=0.0).to(ACC)
         acc_f += a[None, :] * s
-    acc_f = acc_f * inv_c
+        f1_plane += hw
+        f2_plane += hw
+    acc_f = acc_f / C
 
-    out_at = (b * D * D + i * D + js[:, None]) * hw + at_p[None, :]
-    store_ok = (js[:, None] < D) & col_ok[None, :]
+    out_at = (b * DD + ijs[:, None]) * hw + at_p[None, :]
+    store_ok = j_ok[:, None] & col_ok[None, :]
     if DUAL:
         acc_m = tl.zeros([BLOCK_J, BLOCK_W], dtype=ACC)
-        m_base = b * K * hw
-        for k in range(K):
-            a = tl.load(m1 + m_base + k * hw + at_p, mask=col_ok, other=0.0).to(ACC)
-            s = tl.load(m2 + m_base + k * hw + at_shifted, mask=valid, other=0.0).to(ACC)
+        m1_plane = m1 + b * K * hw
+        m2_plane = m2 + b * K * hw
+        for _ in range(K):
+            a = tl.load(m1_plane + at_p, mask=col_ok, other=0.0).to(ACC)
+            s = tl.load(m2_plane + at_shifted, mask=valid, other=0.0).to(ACC)
             acc_m += a[None, :] * s
-        acc_m = acc_m * inv_k
+            m1_plane += hw
+            m2_plane += hw
+        acc_m = acc_m / K
         if STORE_FACTORS:
             tl.store(factor_f + out_at, acc_f.to(factor_f.dtype.element_ty), mask=store_ok)
             tl.store(factor_m + out_at, acc_m.to(factor_m.dtype.element_ty), mask=store_ok)
@@ -110,7 +128,7 @@ def correlation_forward_kernel(
         tl.store(out + out_at, acc_f.to(out.dtype.element_ty), mask=store_ok)
 
 
-@triton.autotune(configs=_BACKWARD_CONFIGS, key=["C", "W", "MAX_DISP"])
+@triton.autotune(configs=_BACKWARD_CONFIGS, key=["C", "W_CLASS", "MAX_DISP"])
 @triton.jit
 def correlation_backward_kernel(
     grad_out,
@@ -120,7 +138,7 @@ def correlation_backward_kernel(
     C,
     H,
     W,
-    inv_c,
+    W_CLASS,
     MAX_DISP: tl.constexpr,
     DILATION: tl.constexpr,
     FOR_SECOND: tl.constexpr,
@@ -132,23 +150,27 @@ def correlation_backward_kernel(
     """Gradient of one correlation input, as a gather (deterministic, no atomics).
 
     With g = grad_out (* scale when HAS_SCALE), both (B, D*D, H, W):
-      FOR_SECOND=False: grad_f1[b,c,p] = inv_c * sum_d g[b,d,p] * f2[b,c,p+d]      (other = f2)
-      FOR_SECOND=True:  grad_f2[b,c,p] = inv_c * sum_d g[b,d,p-d] * f1[b,c,p-d]    (other = f1)
+      FOR_SECOND=False: grad_f1[b,c,p] = sum_d g[b,d,p] * f2[b,c,p+d] / C      (other = f2)
+      FOR_SECOND=True:  grad_f2[b,c,p] = sum_d g[b,d,p-d] * f1[b,c,p-d] / C    (other = f1)
     where terms whose shifted position leaves the image are 0.
+    Grid: (column blocks * H * channel blocks, B).
     """
     D: tl.constexpr = 2 * MAX_DISP + 1
-    pid_x = tl.program_id(0)
-    pid_yc = tl.program_id(1)
-    b = tl.program_id(2).to(tl.int64)
+    pid = tl.program_id(0)
+    b = tl.program_id(1).to(tl.int64)
+    x_blocks = tl.cdiv(W, BLOCK_W)
     c_blocks = tl.cdiv(C, BLOCK_C)
-    y = pid_yc // c_blocks
-    cs = (pid_yc % c_blocks) * BLOCK_C + tl.arange(0, BLOCK_C)
+    pid_x = pid % x_blocks
+    rest = pid // x_blocks
+    cs = (rest % c_blocks) * BLOCK_C + tl.arange(0, BLOCK_C)
+    y = rest // c_blocks
     xs = pid_x * BLOCK_W + tl.arange(0, BLOCK_W)
     hw = H * W
     col_ok = xs < W
     c_ok = cs < C
-    other_base = other + b * C * hw + cs[:, None] * hw
-    g_base = b * D * D * hw
+    other_base = other + b * C * hw + cs.to(tl.int64)[:, None] * hw
+    g_plane = grad_out + b * D * D * hw
+    s_plane = scale + b * D * D * hw
 
     acc = tl.zeros([BLOCK_C, BLOCK_W], dtype=ACC)
     for i in range(D):
@@ -158,31 +180,30 @@ def correlation_backward_kernel(
             if FOR_SECOND:
                 qy = y - dy
                 qx = xs - dx
-                g_y = qy
-                g_x = qx
+                g_at = qy * W + qx
             else:
                 qy = y + dy
                 qx = xs + dx
-                g_y = y
-                g_x = xs
+                g_at = y * W + xs
             ok = (
                 col_ok
                 & (qx >= 0)
                 & (qx < W)
                 & (tl.full([BLOCK_W], 1, tl.int1) & (qy >= 0) & (qy < H))
             )
-            g_at = g_base + (i * D + j) * hw + g_y * W + g_x
-            g = tl.load(grad_out + g_at, mask=ok, other=0.0).to(ACC)
+            g = tl.load(g_plane + g_at, mask=ok, other=0.0).to(ACC)
             if HAS_SCALE:
-                g = g * tl.load(scale + g_at, mask=ok, other=0.0).to(ACC)
+                g = g * tl.load(s_plane + g_at, mask=ok, other=0.0).to(ACC)
             o = tl.load(
                 other_base + qy * W + qx[None, :], mask=c_ok[:, None] & ok[None, :], other=0.0
             ).to(ACC)
             acc += g[None, :] * o
+            g_plane += hw
+            s_plane += hw
 
-    at = b * C * hw + cs[:, None] * hw + y * W + xs[None, :]
+    at = b * C * hw + cs.to(tl.int64)[:, None] * hw + y * W + xs[None, :]
     tl.store(
         grad_in + at,
-        (acc * inv_c).to(grad_in.dtype.element_ty),
+        (acc / C).to(grad_in.dtype.element_ty),
         mask=c_ok[:, None] & col_ok[None, :],
     )

@@ -5,6 +5,8 @@ Imported only by the kernel modules, i.e. only after triton imported successfull
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import triton
 import triton.language as tl
@@ -28,16 +30,67 @@ def accumulator_dtype(dtype: torch.dtype) -> tl.dtype:
     return tl.float64 if dtype == torch.float64 else tl.float32
 
 
+# CUDA's launch limits per grid axis (x, y, z): a bigger grid fails with "invalid argument".
+GRID_LIMITS = (2**31 - 1, 65535, 65535)
+# Kernels index inside one channel plane with int32 arithmetic (pointers are 64-bit).
+MAX_PLANE = 2**31 - 1
+
+
+def check_grid(kernel_name: str, grid: tuple[int, ...]) -> tuple[int, ...]:
+    """``grid`` unchanged, or a ValueError naming the axis past CUDA's limit."""
+    for axis, (size, limit) in enumerate(zip(grid, GRID_LIMITS, strict=False)):
+        if size > limit:
+            raise ValueError(
+                f"{kernel_name}: grid axis {'xyz'[axis]} has {size} programs, over CUDA's limit "
+                f"of {limit} (grid {tuple(grid)}); split the batch"
+            )
+    return tuple(grid)
+
+
+def check_plane(height: int, width: int) -> None:
+    if height * width > MAX_PLANE:
+        raise ValueError(
+            f"an image plane of {height}x{width} has more than 2**31 - 1 pixels, "
+            "which the Triton kernels do not index"
+        )
+
+
+def device_guard(device: torch.device):
+    """The context a launch runs in: ``device`` made current on CUDA (triton launches on the
+    current device and its stream), nothing elsewhere."""
+    if device.type == "cuda":
+        return torch.cuda.device(device)
+    return contextlib.nullcontext()
+
+
 def launch(kernel, grid, *args, **meta) -> None:
-    """Launch ``kernel`` through ``wrap_triton`` so ``torch.compile`` / make_fx can trace it.
+    """Launch ``kernel`` through ``wrap_triton`` so ``torch.compile`` / make_fx can trace it,
+    on the device of its first tensor argument, after checking the grid against CUDA's limits.
 
     In interpreter mode ``wrap_triton`` hands back the raw interpreted function, which would
     dereference a FakeTensor's storage; there (and only there) a launch on fake tensors is a
     no-op, which is exactly what the fake kernel needs: outputs are allocated, not filled.
+    When tracing (fake tensors) the device guard is the compiled graph's business.
     """
-    if interpreting() and any(isinstance(a, torch.Tensor) and is_fake(a) for a in args):
+    tensors = [a for a in args if isinstance(a, torch.Tensor)]
+    fake = any(is_fake(t) for t in tensors)
+    if interpreting() and fake:
         return
-    wrap_triton(kernel)[grid](*args, **meta)
+    name = kernel_name(kernel)
+
+    def checked_grid(meta_of_config):
+        return check_grid(name, grid(meta_of_config) if callable(grid) else grid)
+
+    guard = contextlib.nullcontext() if fake else device_guard(tensors[0].device)
+    with guard:
+        wrap_triton(kernel)[checked_grid](*args, **meta)
+
+
+def kernel_name(kernel) -> str:
+    """The Python name of a (possibly autotuned or interpreted) kernel."""
+    while hasattr(kernel, "fn"):
+        kernel = kernel.fn
+    return getattr(kernel, "__name__", repr(kernel))
 
 
 def kernel_op(name: str):
@@ -74,3 +127,9 @@ def autotune_configs(gpu_configs: list[dict], interpreter_config: dict) -> list[
 
 def next_power_of_2(n: int) -> int:
     return triton.next_power_of_2(max(int(n), 1))
+
+
+def size_class(n: int) -> int:
+    """The autotuner's key for a size: its power-of-two class, so a kernel is tuned once per
+    class instead of once per exact image width (a new resolution would re-tune every level)."""
+    return next_power_of_2(n)

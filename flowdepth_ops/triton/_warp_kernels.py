@@ -24,10 +24,13 @@ _PIXEL_CONFIGS = autotune_configs(
 
 @triton.jit
 def _sample_point(flow, b, ps, p_ok, H, W, BORDER: tl.constexpr, ACC: tl.constexpr):
-    """Sample coordinates of target pixels ``ps`` (flat) and the clip gradient of each axis.
+    """Sample coordinates of target pixels ``ps`` (flat), the clip gradient of each axis, and
+    which pixels sample a number (``sampled``: in range and the flow not NaN).
 
-    H and W may arrive as Python ints (triton specialises an int argument equal to 1), so
-    they are only ever combined with float literals here, never ``.to()``-converted."""
+    A NaN flow samples nothing: its corners read and receive nothing and its flow gradient is
+    0, as in grid_sample; the forward then writes NaN there (``tl.maximum`` would otherwise
+    turn NaN into the clamp bound). H and W may arrive as Python ints (triton specialises an
+    int argument equal to 1), so they are only combined with float literals, never ``.to()``."""
     hw = H * W
     py = ps // W
     px = ps % W
@@ -35,6 +38,9 @@ def _sample_point(flow, b, ps, p_ok, H, W, BORDER: tl.constexpr, ACC: tl.constex
     v = tl.load(flow + b * 2 * hw + hw + ps, mask=p_ok, other=0.0).to(ACC)
     sx = px.to(ACC) + u
     sy = py.to(ACC) + v
+    sampled = p_ok & (sx == sx) & (sy == sy)
+    sx = tl.where(sampled, sx, 0.0)
+    sy = tl.where(sampled, sy, 0.0)
     if BORDER:
         # grid_sample's clip_coordinates_set_grad: the border itself counts as clipped.
         clip_x = ((sx > 0) & (sx < W - 1)).to(ACC)
@@ -47,7 +53,7 @@ def _sample_point(flow, b, ps, p_ok, H, W, BORDER: tl.constexpr, ACC: tl.constex
         # Far-away samples read nothing either way; clamping keeps floor() in int range.
         sx = tl.minimum(tl.maximum(sx, -2.0), W + 1.0)
         sy = tl.minimum(tl.maximum(sy, -2.0), H + 1.0)
-    return sx, sy, clip_x, clip_y
+    return sx, sy, clip_x, clip_y, sampled
 
 
 @triton.jit
@@ -67,7 +73,7 @@ def _corners(sx, sy, p_ok, H, W):
     return x0, x1, y0, y1, 1.0 - wx1, wx1, 1.0 - wy1, wy1, ok_x0, ok_x1, ok_y0, ok_y1
 
 
-@triton.autotune(configs=_PIXEL_CONFIGS, key=["C", "H", "W"])
+@triton.autotune(configs=_PIXEL_CONFIGS, key=["C", "HW_CLASS"])
 @triton.jit
 def warp_forward_kernel(
     x,
@@ -76,6 +82,7 @@ def warp_forward_kernel(
     C,
     H,
     W,
+    HW_CLASS,
     BORDER: tl.constexpr,
     ACC: tl.constexpr,
     BLOCK_P: tl.constexpr,
@@ -88,9 +95,10 @@ def warp_forward_kernel(
     p_ok = ps < hw
     cs = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
     c_ok = cs < C
-    sx, sy, _, _ = _sample_point(flow, b, ps, p_ok, H, W, BORDER, ACC)
-    x0, x1, y0, y1, wx0, wx1, wy0, wy1, ok_x0, ok_x1, ok_y0, ok_y1 = _corners(sx, sy, p_ok, H, W)
-    plane = x + b * C * hw + cs[:, None] * hw
+    sx, sy, _, _, sampled = _sample_point(flow, b, ps, p_ok, H, W, BORDER, ACC)
+    x0, x1, y0, y1, wx0, wx1, wy0, wy1, ok_x0, ok_x1, ok_y0, ok_y1 = _corners(sx, sy, sampled, H, W)
+    channel_at = b * C * hw + cs.to(tl.int64)[:, None] * hw
+    plane = x + channel_at
     cm = c_ok[:, None]
     v00 = tl.load(plane + (y0 * W + x0)[None, :], mask=cm & (ok_y0 & ok_x0)[None, :], other=0.0)
     v01 = tl.load(plane + (y0 * W + x1)[None, :], mask=cm & (ok_y0 & ok_x1)[None, :], other=0.0)
@@ -99,8 +107,10 @@ def warp_forward_kernel(
     value = (v00.to(ACC) * wx0[None, :] + v01.to(ACC) * wx1[None, :]) * wy0[None, :] + (
         v10.to(ACC) * wx0[None, :] + v11.to(ACC) * wx1[None, :]
     ) * wy1[None, :]
-    at = b * C * hw + cs[:, None] * hw + ps[None, :]
-    tl.store(out + at, value.to(out.dtype.element_ty), mask=cm & p_ok[None, :])
+    value = tl.where(sampled[None, :] | ~p_ok[None, :], value, float("nan"))
+    tl.store(
+        out + channel_at + ps[None, :], value.to(out.dtype.element_ty), mask=cm & p_ok[None, :]
+    )
 
 
 # grad_flow reduces over channels one at a time in each thread, so its result does not depend
@@ -116,7 +126,7 @@ _GRAD_FLOW_CONFIGS = autotune_configs(
 )
 
 
-@triton.autotune(configs=_GRAD_FLOW_CONFIGS, key=["C", "H", "W"])
+@triton.autotune(configs=_GRAD_FLOW_CONFIGS, key=["C", "HW_CLASS"])
 @triton.jit
 def warp_grad_flow_kernel(
     grad_out,
@@ -126,6 +136,7 @@ def warp_grad_flow_kernel(
     C,
     H,
     W,
+    HW_CLASS,
     BORDER: tl.constexpr,
     ACC: tl.constexpr,
     BLOCK_P: tl.constexpr,
@@ -136,8 +147,8 @@ def warp_grad_flow_kernel(
     hw = H * W
     ps = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     p_ok = ps < hw
-    sx, sy, clip_x, clip_y = _sample_point(flow, b, ps, p_ok, H, W, BORDER, ACC)
-    x0, x1, y0, y1, wx0, wx1, wy0, wy1, ok_x0, ok_x1, ok_y0, ok_y1 = _corners(sx, sy, p_ok, H, W)
+    sx, sy, clip_x, clip_y, sampled = _sample_point(flow, b, ps, p_ok, H, W, BORDER, ACC)
+    x0, x1, y0, y1, wx0, wx1, wy0, wy1, ok_x0, ok_x1, ok_y0, ok_y1 = _corners(sx, sy, sampled, H, W)
     at00 = y0 * W + x0
     at01 = y0 * W + x1
     at10 = y1 * W + x0
@@ -154,7 +165,7 @@ def warp_grad_flow_kernel(
         v01 = tl.load(plane + at01, mask=ok01, other=0.0).to(ACC)
         v10 = tl.load(plane + at10, mask=ok10, other=0.0).to(ACC)
         v11 = tl.load(plane + at11, mask=ok11, other=0.0).to(ACC)
-        g = tl.load(grad_out + (b * C + c) * hw + ps, mask=p_ok, other=0.0).to(ACC)
+        g = tl.load(grad_out + (b * C + c) * hw + ps, mask=sampled, other=0.0).to(ACC)
         grad_sx += g * ((v01 - v00) * wy0 + (v11 - v10) * wy1)
         grad_sy += g * ((v10 - v00) * wx0 + (v11 - v01) * wx1)
     base = grad_flow + b * 2 * hw + ps
@@ -181,8 +192,8 @@ def warp_corner_kernel(
     hw = H * W
     ps = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     p_ok = ps < hw
-    sx, sy, _, _ = _sample_point(flow, b, ps, p_ok, H, W, BORDER, ACC)
-    x0, x1, y0, y1, wx0, wx1, wy0, wy1, ok_x0, ok_x1, ok_y0, ok_y1 = _corners(sx, sy, p_ok, H, W)
+    sx, sy, _, _, sampled = _sample_point(flow, b, ps, p_ok, H, W, BORDER, ACC)
+    x0, x1, y0, y1, wx0, wx1, wy0, wy1, ok_x0, ok_x1, ok_y0, ok_y1 = _corners(sx, sy, sampled, H, W)
     entry = (b * hw + ps) * 4
     src = b * hw
     tl.store(keys + entry, tl.where(ok_y0 & ok_x0, src + y0 * W + x0, sentinel), mask=p_ok)
@@ -196,42 +207,61 @@ def warp_corner_kernel(
 
 
 @triton.jit
-def warp_grad_x_kernel(
-    grad_out,
+def range_sum_kernel(
+    values,
     order,
     weights,
-    starts,
-    grad_x,
+    range_start,
+    range_end,
+    dest,
+    R,
     C,
     hw,
-    total,
+    GATHER: tl.constexpr,
+    TO_IMAGE: tl.constexpr,
+    ACCUMULATE: tl.constexpr,
     ACC: tl.constexpr,
-    BLOCK_Q: tl.constexpr,
+    BLOCK_R: tl.constexpr,
     BLOCK_C: tl.constexpr,
 ):
-    """grad_x[b, c, q] = sum over entries e of source pixel q (in sorted order) of
-    weights[e] * grad_out[b, c, target(e)]: the scatter of grid_sample's backward, rewritten
-    as a gather over the CSR lists ``starts``/``order``. grid (source blocks, channel blocks)."""
-    qs = tl.program_id(0) * BLOCK_Q + tl.arange(0, BLOCK_Q).to(tl.int64)
-    q_ok = qs < total
+    """dest[r, c] (+)= sum over idx in [range_start[r], range_end[r]) of the source row idx, in
+    order; one program per (block of BLOCK_R destination rows, block of BLOCK_C channels).
+
+    GATHER: the source rows are sorted corner entries, row idx being
+    ``weights[e] * values[b, c, target(e)]`` with e = order[idx] and values = grad_out
+    (B, C, H, W); else ``values[idx, c]`` of a (rows, C) partial-sum buffer. TO_IMAGE: row r is
+    pixel r = b*H*W + p of dest = grad_x (B, C, H, W); else a row of a (R, C) buffer. The host
+    keeps every range at most a fixed piece long, so no program loops over a long list."""
+    rs = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R).to(tl.int64)
+    r_ok = rs < R
     cs = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
     c_ok = cs < C
-    b = qs // hw
-    start = tl.load(starts + qs, mask=q_ok, other=0)
-    end = tl.load(starts + qs + 1, mask=q_ok, other=0)
+    channel_at = cs.to(tl.int64)[:, None] * hw
+    start = tl.load(range_start + rs, mask=r_ok, other=0)
+    end = tl.load(range_end + rs, mask=r_ok, other=0)
     longest = tl.max(end - start, axis=0)
-    plane = grad_out + (b * C * hw)[None, :] + cs[:, None] * hw
-    acc = tl.zeros([BLOCK_C, BLOCK_Q], dtype=ACC)
+    acc = tl.zeros([BLOCK_C, BLOCK_R], dtype=ACC)
     for step in range(0, longest):
         idx = start + step
-        ok = q_ok & (idx < end)
-        entry = tl.load(order + idx, mask=ok, other=0)
-        weight = tl.load(weights + entry, mask=ok, other=0.0)
-        target = (entry // 4) % hw
-        g = tl.load(plane + target[None, :], mask=c_ok[:, None] & ok[None, :], other=0.0)
-        acc += weight[None, :] * g.to(ACC)
-    at = (b * C * hw + qs % hw)[None, :] + cs[:, None] * hw
-    tl.store(grad_x + at, acc.to(grad_x.dtype.element_ty), mask=c_ok[:, None] & q_ok[None, :])
+        ok = r_ok & (idx < end)
+        both_ok = c_ok[:, None] & ok[None, :]
+        if GATHER:
+            entry = tl.load(order + idx, mask=ok, other=0)
+            weight = tl.load(weights + entry, mask=ok, other=0.0)
+            target = entry // 4
+            at = ((target // hw) * C * hw + target % hw)[None, :] + channel_at
+            acc += weight[None, :] * tl.load(values + at, mask=both_ok, other=0.0).to(ACC)
+        else:
+            at = idx[None, :] * C + cs[:, None]
+            acc += tl.load(values + at, mask=both_ok, other=0.0).to(ACC)
+    if TO_IMAGE:
+        out_at = ((rs // hw) * C * hw + rs % hw)[None, :] + channel_at
+    else:
+        out_at = rs[None, :] * C + cs[:, None]
+    out_ok = c_ok[:, None] & r_ok[None, :]
+    if ACCUMULATE:
+        acc += tl.load(dest + out_at, mask=out_ok, other=0.0).to(ACC)
+    tl.store(dest + out_at, acc.to(dest.dtype.element_ty), mask=out_ok)
 
 
 @triton.jit
