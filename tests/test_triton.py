@@ -12,6 +12,8 @@ bitwise determinism).
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -376,23 +378,52 @@ def test_is_available_reports_torch_without_triton_op():
     )
 
 
+GPU_CHECK = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(CUDA, reason="on a GPU the script runs for real (benchmarks/gpu_check.py)")
-def test_gpu_check_dry_run_agrees_with_reference():
-    """The GPU check script runs end to end in the interpreter; its error column is tiny."""
+def test_gpu_check_dry_run_covers_every_section_and_passes(tmp_path):
+    """The GPU check runs end to end in the interpreter and writes its JSON: every op in every
+    dtype checked forward and backward, every section present, no misses, exit status 0."""
     environment = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"
     done = subprocess.run(
-        [sys.executable, str(script), "--dry-run"],
+        [sys.executable, str(GPU_CHECK), "--dry-run", "--out", str(tmp_path)],
         capture_output=True,
         text=True,
         env=environment,
-        timeout=120,
-        check=True,
+        timeout=400,
     )
-    rows = [line.split() for line in done.stdout.splitlines() if line.startswith("tiny")]
-    assert len(rows) == 6, done.stdout
-    assert all(float(row[-1]) < 1e-5 for row in rows), done.stdout
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    report = json.loads((tmp_path / "gpu_check.json").read_text())
+    sections = report["sections"]
+    expected = {"tests", "accuracy", "limits", "determinism", "nan_fill", "timing", "network"}
+    assert expected | {"compile"} == set(sections) and report["misses"] == []
+    checked = {(row["op"], row["dtype"]) for row in sections["accuracy"]}
+    ops = {row["op"] for row in sections["accuracy"]}
+    assert len(ops) == 7 and len(checked) == 7 * 4
+    assert {row["shape"] for row in sections["accuracy"]} >= {"tiny", "tiny cl", "tiny md0"}
+    assert {row["case"].split()[-1] for row in sections["network"]} == {"float32", "bfloat16"}
+    assert any(row["level"] == "compilations" and row["error"] == 1 for row in sections["compile"])
+
+
+def test_gpu_check_misses_a_wrong_op(backend):
+    """The accuracy section fails an op whose values are off by 1 % (the old script printed an
+    error column and never compared it)."""
+    spec = importlib.util.spec_from_file_location("gpu_check", GPU_CHECK)
+    gpu_check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gpu_check)
+    ctx = gpu_check.Context(dry_run=not CUDA)
+
+    class OffByOnePercent:
+        def __getattr__(self, name):
+            function = getattr(backend, name)
+            return (lambda *a: function(*a) * 1.01) if name == "correlation" else function
+
+    ctx.fast = OffByOnePercent()
+    rows = gpu_check.accuracy_of_every_op(ctx, "tiny", (1, 2, 3, 5), 1, 1, False, "float32")
+    missed = {row["op"] for row in rows if not row["ok"]}
+    assert missed == {"correlation"}, rows
 
 
 @pytest.mark.skipif(CUDA, reason="only meaningful without a CUDA device")

@@ -131,5 +131,10 @@ def next_power_of_2(n: int) -> int:
 
 def size_class(n: int) -> int:
     """The autotuner's key for a size: its power-of-two class, so a kernel is tuned once per
-    class instead of once per exact image width (a new resolution would re-tune every level)."""
+    class instead of once per exact image width (a new resolution would re-tune every level).
+
+    A symbolic size (``torch.compile(dynamic=True)``) passes through unchanged: rounding it
+    would specialise the graph on the size and recompile it for every level."""
+    if isinstance(n, torch.SymInt):
+        return n
     return next_power_of_2(n)
