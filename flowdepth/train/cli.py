@@ -29,6 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--variant", help="model variant I..VI")
     parser.add_argument("--device", help="auto (CUDA when available), cpu or cuda")
     parser.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16", "auto"),
+        help="bfloat16: autocast networks, float32 weights and losses; auto: bfloat16 on CPUs "
+        "with AMX/AVX-512 BF16 and bf16-capable GPUs, else float32 (default float32)",
+    )
+    parser.add_argument(
         "--print-config", action="store_true", help="print the resolved config as JSON and exit"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar (progress=false)")
@@ -48,6 +54,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bo
         ("output_dir", args.output_dir),
         ("variant", args.variant),
         ("device", args.device),
+        ("precision", args.precision),
     ):
         if value is not None:
             overrides.append(f"{key}={json.dumps(value)}")
@@ -62,6 +69,8 @@ def run_training(config: TrainConfig):
     from .trainer import Trainer
 
     trainer = Trainer(config)
+    if trainer.context.is_main and config.precision != trainer.precision:
+        print(f"flowdepth train: precision {config.precision} -> {trainer.precision}")
     try:
         result = trainer.fit()
     finally:

@@ -22,6 +22,7 @@ from typing import Any
 
 from ..data.images import FRAME_EXTENSIONS
 from ..evaluate.depth_metrics import DEPTH_METRIC_NAMES
+from .precision import TRAIN_PRECISIONS
 
 STAGE_NAMES = ("depth", "flow", "f2d")
 # The Eigen depth metrics validation can select best.pt by (a1..a3: higher is better).
@@ -218,6 +219,9 @@ class TrainConfig:
     stage). ``threads``: ``torch.set_num_threads`` per process (None: leave as is).
     ``device``: ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
     ``ema_decay``: the cap of the teacher's EMA coefficient (``model.ema_window`` sets its ramp).
+    ``precision``: ``"float32"``, ``"bfloat16"`` (autocast networks, float32 weights, optimiser
+    and losses) or ``"auto"`` (bfloat16 where the hardware runs it fast; see
+    :mod:`flowdepth.train.precision`).
     """
 
     variant: str = "VI"
@@ -231,6 +235,7 @@ class TrainConfig:
     seed: int = 0
     threads: int | None = None
     device: str = "auto"
+    precision: str = "float32"
     output_dir: str = "runs/train"
     log_every: int = 10
     logging: LoggingConfig = field(default_factory=LoggingConfig)
@@ -271,6 +276,10 @@ def validate(config: TrainConfig) -> None:
         )
     if config.batch_size < 1:
         raise ConfigError(f"batch_size must be >= 1, got {config.batch_size}")
+    if config.precision not in TRAIN_PRECISIONS:
+        raise ConfigError(
+            f"precision must be one of {', '.join(TRAIN_PRECISIONS)}, got {config.precision!r}"
+        )
     if not config.stages:
         raise ConfigError("stages must list at least one stage")
     for i, stage in enumerate(config.stages):

@@ -22,6 +22,7 @@ from flowdepth_ops import backward_warp
 
 from .config import LossConfig
 from .matching_pairs import known_flow_pair
+from .precision import as_float32, network_autocast
 
 
 class TrainingObjective(nn.Module):
@@ -32,6 +33,8 @@ class TrainingObjective(nn.Module):
         pose_net: ``PoseNet``; ``pose_net(I_a, I_b) -> (axisangle, translation)``.
         losses: loss weights and switches.
         frame_offsets: the dataset's frame order, e.g. ``(0, -1, 1)``.
+        precision: ``"float32"`` or ``"bfloat16"`` (the networks under autocast, their outputs
+            cast to float32 before every loss; see :mod:`flowdepth.train.precision`).
     """
 
     def __init__(
@@ -40,12 +43,19 @@ class TrainingObjective(nn.Module):
         pose_net: nn.Module,
         losses: LossConfig,
         frame_offsets: Sequence[int],
+        precision: str = "float32",
     ) -> None:
         super().__init__()
         self.model = model
         self.pose_net = pose_net
         self.losses = losses
         self.frame_offsets = tuple(frame_offsets)
+        self.precision = precision
+
+    def _network(self, network: nn.Module, *args, **kwargs):
+        """``network(*args, **kwargs)`` in the run's precision, its outputs in float32."""
+        with network_autocast(self.precision, args[0].device):
+            return as_float32(network(*args, **kwargs))
 
     def _frame(self, frames: torch.Tensor, offset: int) -> torch.Tensor:
         return frames[:, self.frame_offsets.index(offset)]
@@ -58,9 +68,9 @@ class TrainingObjective(nn.Module):
                 continue
             source = self._frame(frames_aug, offset)
             if offset < 0:
-                axisangle, translation = self.pose_net(source, image_t)
+                axisangle, translation = self._network(self.pose_net, source, image_t)
             else:
-                axisangle, translation = self.pose_net(image_t, source)
+                axisangle, translation = self._network(self.pose_net, image_t, source)
             poses.append(
                 transformation_from_parameters(
                     axisangle[:, 0], translation[:, 0], invert=offset < 0
@@ -98,7 +108,7 @@ class TrainingObjective(nn.Module):
         shift = self._pair_shift(image_t1) if flow_loss else None
         if shift is not None:
             image_t1 = shift_frame(image_t1, shift)
-        output = self.model(image_t, image_t1, backward=flow_loss, flow=flow_loss)
+        output = self._network(self.model, image_t, image_t1, backward=flow_loss, flow=flow_loss)
 
         sources = [self._frame(color, o) for o in self.frame_offsets if o != 0]
         depth, depth_terms = depth_loss(
@@ -142,7 +152,7 @@ class TrainingObjective(nn.Module):
         """Supervised multi-scale EPE on ``(J, image_t)`` pairs of known random flow
         (:func:`~flowdepth.train.matching_pairs.known_flow_pair`)."""
         first, flow, valid = known_flow_pair(image_t, self.losses.flow_matching_motion)
-        output = self.model(first, image_t, flow=True)
+        output = self._network(self.model, first, image_t, flow=True)
         loss, _ = supervised_flow_loss(output.flow, flow, valid)
         return loss
 

@@ -50,6 +50,7 @@ from .distributed import (
 )
 from .metrics import MetricsLog, MetricWindow
 from .objective import TrainingObjective
+from .precision import resolve_precision
 from .stages import (
     StagePlan,
     build_optimizer,
@@ -134,8 +135,9 @@ class Trainer:
         self.model, self.pose_net = build_networks(config)
         self.model.to(self.device)
         self.pose_net.to(self.device)
+        self.precision = resolve_precision(config.precision, self.device)
         self.objective = TrainingObjective(
-            self.model, self.pose_net, config.loss, config.data.frame_offsets
+            self.model, self.pose_net, config.loss, config.data.frame_offsets, self.precision
         )
         seed_everything(config.seed + 1_000_003 * self.context.rank)  # per-rank augmentation
         self.loss_generator = torch.Generator(device=self.device)
