@@ -190,6 +190,12 @@ def _add_ablation(sub: argparse._SubParsersAction) -> None:
         "--seeds", type=int, default=1, help="train each variant with seeds 0..N-1 (mean ± std)"
     )
     p.add_argument("--threads", type=int, default=None, help="torch threads per run")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="runs trained at once in separate processes (default: 2 on 2 or more cores)",
+    )
     p.set_defaults(func=_run_ablation)
 
 
@@ -203,6 +209,7 @@ def _run_ablation(args: argparse.Namespace) -> None:
         steps=args.steps,
         seeds=args.seeds,
         threads=args.threads,
+        jobs=args.jobs,
     )
 
 

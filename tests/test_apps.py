@@ -26,6 +26,7 @@ from flowdepth.train.trained_model import load_trained_model
 from flowdepth.viz import save_png
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+ONE_JOB = {"jobs": 1, "threads": 1}  # in this process, so capsys sees what it prints
 TINY = DemoSettings(
     height=64,
     width=128,
@@ -345,23 +346,35 @@ def test_ablation_findings_compare_the_change_with_the_seeds_spread():
     assert "| D2F improves flow | I → II | epe_noc |" in format_findings(check_findings(summary))
 
 
+def test_ablation_runs_side_by_side_give_the_results_of_one_after_the_other(tmp_path):
+    """Two worker processes train the same runs (from the same shared depth stage) as the
+    inline loop does, bitwise at equal thread counts."""
+    settings = dict(variants=["I", "V"], steps=1, seeds=1, sizes=TINY, threads=1)
+    inline = run_ablation(tmp_path / "inline", jobs=1, **settings)
+    side_by_side = run_ablation(tmp_path / "workers", jobs=2, **settings)
+    for one, other in zip(inline, side_by_side, strict=True):
+        for key in ("abs_rel", "epe", "epe_noc"):
+            assert one[key] == other[key], (one["model"], key)
+    assert (tmp_path / "workers" / "depth_stage_seed0" / "depth_stage.pt").is_file()
+
+
 def test_ablation_keeps_finished_runs_and_resumes_cut_off_ones(tmp_path, capsys):
     """A rerun into the same folder reuses a finished run's result; a run cut off after its
     last checkpoint resumes from it and ends with the same model, hence the same metrics."""
     torch.set_num_threads(1)
-    first = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY)
+    first = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY, **ONE_JOB)
     result_path = tmp_path / "run_I_seed0" / "result.json"
     assert result_path.is_file()
     capsys.readouterr()
-    again = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY)
+    again = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY, **ONE_JOB)
     assert "kept the result" in capsys.readouterr().out
     for key in ("abs_rel", "epe", "epe_noc", "zero_flow_epe"):
         assert again[0][key] == first[0][key], key
     result_path.unlink()  # as if evaluation had been cut off after training
-    resumed = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY)
+    resumed = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY, **ONE_JOB)
     assert "resuming from" in capsys.readouterr().out
     for key in ("abs_rel", "epe", "epe_noc"):
         assert resumed[0][key] == first[0][key], key
-    other_budget = run_ablation(tmp_path, variants=["I"], steps=2, seeds=1, sizes=TINY)
+    other_budget = run_ablation(tmp_path, variants=["I"], steps=2, seeds=1, sizes=TINY, **ONE_JOB)
     assert "kept the result" not in capsys.readouterr().out
     assert other_budget[0]["abs_rel"] != first[0]["abs_rel"]

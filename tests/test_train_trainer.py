@@ -5,6 +5,7 @@ Everything runs at 64x128 with batch 1 and 1-2 steps per stage, single-threaded.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -160,6 +161,72 @@ def test_resume_continues_exactly_like_the_uninterrupted_run(full_run, synthetic
     assert all(torch.equal(final[k], reference[k]) for k in reference)
     rows = (run_dir / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4, 5]
+
+
+def depth_stage_of(config, run_dir):
+    """Train only ``config``'s depth stage into ``run_dir``; the saved depth stage's path."""
+    trainer = Trainer(
+        dataclasses.replace(config, stages=config.stages[:1], output_dir=str(run_dir))
+    )
+    trainer.fit()
+    return trainer.save_depth_stage(run_dir / "depth_stage.pt")
+
+
+def test_a_run_started_from_a_saved_depth_stage_equals_one_that_trained_it(
+    full_run, synthetic_raw, tmp_path
+):
+    """The depth stage's weights, position and RNG states carry over: the flow and F2D steps
+    are bitwise those of the run that trained its own depth stage."""
+    config, uninterrupted, expected = full_run
+    depth_stage = depth_stage_of(config, tmp_path / "depth")
+    trainer = Trainer(dataclasses.replace(config, output_dir=str(tmp_path / "run")))
+    trainer.start_from_depth_stage(depth_stage)
+    result = trainer.fit()
+    assert result.completed and result.global_step == expected.global_step
+    assert result.losses == expected.losses[2:]
+    final, reference = snapshot(trainer.model), snapshot(uninterrupted.model)
+    assert all(torch.equal(final[k], reference[k]) for k in reference)
+
+
+def test_another_variant_takes_the_depth_network_and_keeps_its_own_flow_branch(
+    full_run, synthetic_raw, tmp_path
+):
+    config, _, _ = full_run
+    depth_stage = depth_stage_of(config, tmp_path / "depth")
+    saved = torch.load(depth_stage, weights_only=True)
+    baseline = Trainer(tiny_config(synthetic_raw, tmp_path / "I", "variant=I", steps=(2, 2, 1)))
+    fresh_pwc = snapshot(baseline.model.baseline.pwc)
+    baseline.start_from_depth_stage(depth_stage)
+    depth = baseline.model.depth_network().state_dict()
+    assert all(torch.equal(depth[k], saved["depth_network"][k]) for k in saved["depth_network"])
+    assert all(
+        torch.equal(v, fresh_pwc[k]) for k, v in baseline.model.baseline.pwc.state_dict().items()
+    )
+    assert baseline.pose_net.state_dict().keys() == saved["pose"].keys()
+    assert baseline.state.stage_index == 1 and baseline.state.global_step == 2
+    assert baseline.fit().completed
+
+
+def test_a_depth_stage_from_other_settings_or_unfinished_is_refused(
+    full_run, synthetic_raw, tmp_path
+):
+    config, _, _ = full_run
+    depth_stage = depth_stage_of(config, tmp_path / "depth")
+    other_seed = Trainer(tiny_config(synthetic_raw, tmp_path / "s", "seed=7", steps=(2, 2, 1)))
+    with pytest.raises(ValueError, match=r"other \['seed'\]"):
+        other_seed.start_from_depth_stage(depth_stage)
+    longer = Trainer(tiny_config(synthetic_raw, tmp_path / "l", steps=(3, 2, 1)))
+    with pytest.raises(ValueError, match=r"stages\.0"):
+        longer.start_from_depth_stage(depth_stage)
+    unfinished = Trainer(tiny_config(synthetic_raw, tmp_path / "u", steps=(2, 2, 1)))
+    with pytest.raises(ValueError, match="just finished its first stage"):
+        unfinished.save_depth_stage(tmp_path / "u" / "depth_stage.pt")
+    with pytest.raises(CheckpointError, match="belongs to variant VI"):
+        unfinished.start_from_depth_stage(uninterrupted_checkpoint(full_run))
+
+
+def uninterrupted_checkpoint(full_run):
+    return full_run[2].checkpoint
 
 
 def test_dataloader_workers_do_not_change_the_batches(full_run, synthetic_raw, tmp_path):

@@ -8,6 +8,12 @@ the initial weights, the data order and the augmentation). Writes, into the outp
 - ``ablation.csv`` / ``ablation.json``: every run's row (``seed`` column) and the summary;
 - ``bubble_chart.png`` when matplotlib is installed (the means).
 
+Each seed's depth stage is trained once, in ``depth_stage_seed<seed>/``, and every variant's
+run of that seed starts its flow stage from it: the depth stage trains the same network (the
+depth encoder and decoder, the pose net) in every variant, so sharing it costs the comparison
+nothing, takes a sixth of the depth steps and leaves the variants' differences to the stages
+that differ. Runs go ``jobs`` at a time in worker processes.
+
 The full table takes hours on a CPU, so it can be built in pieces: each run keeps its result in
 ``run_<variant>_seed<seed>/result.json`` and a rerun into the same folder with the same settings
 reuses it; a run that was cut off resumes from its last checkpoint (every
@@ -18,8 +24,11 @@ to write the table from the kept results.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
+import multiprocessing
+import os
 import shutil
 import time
 from collections.abc import Mapping, Sequence
@@ -31,6 +40,7 @@ import torch
 from ..evaluate import format_table, write_csv, write_json
 from ..evaluate.report import summarise_runs
 from ..evaluate.runner import evaluate_model
+from ..progress import set_progress
 from .demo import DemoSettings, prepare_synthetic_data, train_config
 
 DESCRIPTIONS = {
@@ -47,6 +57,8 @@ QUICK_STEPS = (20, 20, 10)
 # plus ~20 s of evaluation -> ~410 s per run. A 2-core AMD EPYC VM takes about 2.3x as long.
 FULL_STEPS = (150, 140, 30)
 CHECKPOINT_EVERY = 50
+# The network each seed's shared depth stage is trained in.
+DEPTH_STAGE_NETWORK = "VI"
 
 # The paper's directional claims (Sec. IV-A): (finding, from, to, metric); lower is better.
 PAPER_FINDINGS: tuple[tuple[str, str, str, str], ...] = (
@@ -70,10 +82,18 @@ def run_ablation(
     steps: int | None = None,
     seeds: int = 1,
     threads: int | None = None,
+    jobs: int | None = None,
     sizes: DemoSettings | None = None,
 ) -> list[dict]:
     """Train + evaluate each variant with each seed on the same data and step budget, reusing
     the results of runs already finished in ``out_dir`` with the same settings.
+
+    Each seed's depth stage is trained once and starts every variant's flow stage
+    (:func:`_finished_depth_stage`): the depth stage trains the same network in every variant.
+    ``jobs`` runs that many trainings at once in separate processes, each with
+    ``threads`` torch threads (default: the cores this process may use, shared out); on
+    2 cores, 2 one-thread runs take 0.75x the time of one two-thread run after the other.
+    Default: 2 jobs on 2 or more cores.
 
     ``sizes``: the data and batch sizes (default: the demo's, :class:`DemoSettings`); its steps,
     variant and seed are replaced by the budget and each run's.
@@ -87,6 +107,10 @@ def run_ablation(
         raise ValueError(f"unknown variants {unknown}; choose from {list(DESCRIPTIONS)}")
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
+    jobs = default_jobs() if jobs is None else jobs
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    threads = threads or max(1, available_cores() // jobs)
     budget = QUICK_STEPS if quick else FULL_STEPS
     if steps is not None:
         budget = (steps, steps, max(1, steps // 3))
@@ -95,16 +119,30 @@ def run_ablation(
     base = dataclasses.replace(sizes or DemoSettings(), steps=budget, seed=0)
     data_dir = prepare_synthetic_data(out / "data", base)
     started = time.perf_counter()
-    runs: list[dict] = []
-    for variant in variants:
-        for seed in range(seeds):
-            settings = dataclasses.replace(base, variant=variant, seed=seed)
-            print(
-                f"== run {len(runs) + 1}/{len(variants) * seeds}: variant {variant} seed {seed}: "
-                f"{DESCRIPTIONS[variant]} ({sum(budget)} steps)"
+    print(f"{len(variants) * seeds} runs, {jobs} at a time with {threads} torch threads each")
+    with _executor(jobs) as executor:
+        depth_stages = list(
+            executor.map(
+                _finished_depth_stage,
+                [dataclasses.replace(base, seed=seed) for seed in range(seeds)],
+                [out / f"depth_stage_seed{seed}" for seed in range(seeds)],
+                [threads] * seeds,
+                [data_dir] * seeds,
             )
-            run_dir = out / f"run_{variant}_seed{seed}"
-            runs.append(_finished_run(settings, run_dir, threads, data_dir))
+        )
+        pending = []
+        for variant in variants:
+            for seed in range(seeds):
+                settings = dataclasses.replace(base, variant=variant, seed=seed)
+                run_dir = out / f"run_{variant}_seed{seed}"
+                pending.append(
+                    executor.submit(
+                        _finished_run, settings, run_dir, threads, data_dir, depth_stages[seed]
+                    )
+                )
+        runs: list[dict] = []
+        for future in pending:
+            runs.append(future.result())
             write_json(out / "ablation.json", {"steps": budget, "seeds": seeds, "runs": runs})
     summary = summarise_runs(runs)
     minutes = (time.perf_counter() - started) / 60
@@ -127,45 +165,153 @@ def run_ablation(
     return summary
 
 
+def available_cores() -> int:
+    """The CPU cores this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def default_jobs() -> int:
+    """Trainings run at once by default: 2 where there are 2 cores or more.
+
+    At the demo's size a training step scales poorly from 1 to 2 threads (a flow step took
+    7.6 s on 1 thread, 4.9 s on 2 on a 2-core EPYC VM) while two one-thread runs side by side
+    took 7.2-7.4 s a step each: 1.33x the throughput.
+    """
+    return 2 if available_cores() >= 2 else 1
+
+
+class _InlineExecutor(concurrent.futures.Executor):
+    """Runs each submitted call at once in this process (``jobs=1``: no worker processes,
+    output and errors as in a plain loop)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as error:
+            future.set_exception(error)
+        return future
+
+
+def _executor(jobs: int) -> concurrent.futures.Executor:
+    if jobs == 1:
+        return _InlineExecutor()
+    return concurrent.futures.ProcessPoolExecutor(
+        max_workers=jobs,
+        mp_context=multiprocessing.get_context("spawn"),  # no fork of a threaded torch
+        initializer=_start_worker,
+    )
+
+
+def _start_worker() -> None:
+    torch.set_flush_denormal(True)
+    set_progress(False)  # bars of runs side by side would overwrite each other
+
+
+def _settings_key(settings: DemoSettings, **extra: Any) -> dict[str, Any]:
+    return json.loads(json.dumps({**dataclasses.asdict(settings), **extra}))
+
+
+def _finished_depth_stage(
+    settings: DemoSettings, stage_dir: Path, threads: int, data_dir: Path
+) -> Path:
+    """The file of ``settings.seed``'s depth stage, which starts every variant's flow stage:
+    kept from an earlier call with the same settings, or trained now (in variant VI's network;
+    the variants share the depth network's structure and initial weights, and the depth stage
+    trains nothing else but the pose net)."""
+    depth_settings = dataclasses.replace(settings, variant=DEPTH_STAGE_NETWORK)
+    stage_file = stage_dir / "depth_stage.pt"
+    key = _settings_key(  # without the later stages' settings, which it does not depend on
+        depth_settings,
+        steps=settings.steps[:1],
+        learning_rates=settings.learning_rates[:1],
+    )
+    if _kept_result(stage_dir, key) is not None and stage_file.is_file():
+        print(f"   kept the depth stage of seed {settings.seed} in {stage_file}")
+        return stage_file
+    _start_afresh_unless(stage_dir, key)
+    print(f"== depth stage of seed {settings.seed} ({settings.steps[0]} steps)")
+    started = time.perf_counter()
+    trainer = _trainer(depth_settings, data_dir, stage_dir, threads, stages=1)
+    trainer.fit()
+    trainer.save_depth_stage(stage_file)
+    minutes = (time.perf_counter() - started) / 60
+    write_json(stage_dir / "result.json", {"settings": key, "result": {"train_minutes": minutes}})
+    return stage_file
+
+
 def _finished_run(
-    settings: DemoSettings, run_dir: Path, threads: int | None, data_dir: Path
+    settings: DemoSettings, run_dir: Path, threads: int, data_dir: Path, depth_stage: Path
 ) -> dict:
     """The result row of one run: kept from an earlier call with the same settings, or
-    trained (resumed from its last checkpoint when one is there) and evaluated now."""
-    result_path, settings_path = run_dir / "result.json", run_dir / "ablation_settings.json"
-    key = json.loads(json.dumps(dataclasses.asdict(settings)))
-    if result_path.is_file():
-        kept = json.loads(result_path.read_text())
-        if kept.get("settings") == key:
-            print(f"   kept the result in {result_path}")
-            return kept["result"]
+    trained from ``depth_stage`` (resumed from its last checkpoint when one is there) and
+    evaluated now."""
+    key = _settings_key(settings, depth_stage="shared by the variants of a seed")
+    kept = _kept_result(run_dir, key)
+    if kept is not None:
+        print(f"   kept the result in {run_dir / 'result.json'}")
+        return kept
+    _start_afresh_unless(run_dir, key)
+    print(f"== variant {settings.variant} seed {settings.seed}: {DESCRIPTIONS[settings.variant]}")
+    result = _train_and_evaluate(settings, data_dir, run_dir, threads, depth_stage)
+    write_json(run_dir / "result.json", {"settings": key, "result": result})
+    print(
+        f"   variant {settings.variant} seed {settings.seed}: EPE {result['epe']:.3f} = "
+        f"{result['epe_ratio']:.2f}x zero flow, abs rel {result['abs_rel']:.3f}"
+    )
+    return result
+
+
+def _kept_result(run_dir: Path, key: dict[str, Any]) -> dict | None:
+    """The result an earlier call left in ``run_dir`` with the settings ``key``, or None."""
+    kept = _read_json(run_dir / "result.json")
+    return kept["result"] if kept is not None and kept.get("settings") == key else None
+
+
+def _start_afresh_unless(run_dir: Path, key: dict[str, Any]) -> None:
+    """Keep ``run_dir`` (and its checkpoints, to resume from) only when it holds a run with
+    the settings ``key``; record ``key`` there."""
+    settings_path = run_dir / "ablation_settings.json"
     if run_dir.exists() and _read_json(settings_path) != key:
         print(f"   {run_dir} holds a run with other settings: starting it afresh")
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(settings_path, key)
-    result = _train_and_evaluate(settings, data_dir, run_dir, threads)
-    write_json(result_path, {"settings": key, "result": result})
-    return result
 
 
 def _read_json(path: Path) -> Any:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _train_and_evaluate(
-    settings: DemoSettings, data_dir: Path, run_dir: Path, threads: int | None
-) -> dict:
+def _trainer(
+    settings: DemoSettings, data_dir: Path, run_dir: Path, threads: int, stages: int = 3
+) -> Any:
+    """The demo-sized trainer of ``settings`` with its first ``stages`` stages, resumed from
+    the last checkpoint in ``run_dir`` when there is one."""
     from ..train.trainer import Trainer
 
-    started = time.perf_counter()
     config = train_config(settings, data_dir / "raw", run_dir, threads)
     checkpoint = run_dir / "checkpoints" / "last.pt"
     if checkpoint.is_file():
         print(f"   resuming from {checkpoint}")
-    resume = str(checkpoint) if checkpoint.is_file() else None
-    config = dataclasses.replace(config, checkpoint_every=CHECKPOINT_EVERY, resume=resume)
-    trainer = Trainer(config)
+    config = dataclasses.replace(
+        config,
+        stages=config.stages[:stages],
+        checkpoint_every=CHECKPOINT_EVERY,
+        resume=str(checkpoint) if checkpoint.is_file() else None,
+    )
+    return Trainer(config)
+
+
+def _train_and_evaluate(
+    settings: DemoSettings, data_dir: Path, run_dir: Path, threads: int, depth_stage: Path
+) -> dict:
+    started = time.perf_counter()
+    trainer = _trainer(settings, data_dir, run_dir, threads)
+    if trainer.config.resume is None:
+        trainer.start_from_depth_stage(depth_stage)
     trainer.fit()
     metrics = evaluate_model(trainer.model, data_dir, settings.height, settings.width)
     return {

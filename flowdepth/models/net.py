@@ -218,6 +218,16 @@ class FlowDepthNet(nn.Module):
             "f2d": [] if self.f2d is None else list(self.f2d.parameters()),
         }
 
+    def depth_network(self) -> nn.ModuleDict:
+        """The depth encoder and depth decoder as ``{"encoder", "depth_decoder"}``, the same
+        structure in every variant (variant I's separate depth net, or the shared encoder), so
+        a depth stage trained in one variant's network can start another's flow stage."""
+        if not self.config.shared_encoder:
+            encoder, decoder = self.baseline.depth_encoder, self.baseline.depth_decoder
+        else:
+            encoder, decoder = self.encoder, self.depth_decoder
+        return nn.ModuleDict({"encoder": encoder, "depth_decoder": decoder})
+
     def update_teacher(self, step: int) -> None:
         """EMA step of the teacher after optimiser step ``step`` (from 0); no-op without EMA."""
         if self.teacher is not None:

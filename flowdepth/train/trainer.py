@@ -66,6 +66,10 @@ from .validation import HIGHER_IS_BETTER, validate, validation_dataset
 # Spreads the sampler seeds of different stages apart (stage k, epoch e -> k * this + e).
 _STAGE_EPOCH_STRIDE = 100_003
 _PROGRESS_TERMS = ("loss", "depth", "flow")
+# The variant tag of a checkpoint that holds only a finished depth stage.
+DEPTH_STAGE = "depth stage"
+# The settings a depth stage depends on, besides the stage itself.
+_DEPTH_STAGE_INPUTS = ("model", "data", "loss", "optimizer", "batch_size", "seed", "precision")
 
 __all__ = ["NonFiniteLossError", "TrainResult", "TrainState", "Trainer", "build_networks"]
 
@@ -469,34 +473,39 @@ class Trainer:
     ) -> Path:
         """Write a checkpoint on rank 0 (every rank must call: RNG states are gathered);
         ``as_last``: it is the one a crash would resume from (``best.pt`` is not)."""
-        broadcast_buffers(self.objective, self.context)
-        rng = gather_objects(capture_rng_state(), self.context)
-        generators = gather_objects(self.loss_generator.get_state(), self.context)
         path = self.checkpoint_dir / name
+        position = self._position()
         if self.context.is_main:
             save_checkpoint(
                 path,
                 {
                     "variant": self.config.variant,
                     "model": self.model.state_dict(),
-                    "pose": self.pose_net.state_dict(),
                     "optimizer": None if optimizer is None else optimizer.state_dict(),
-                    "state": asdict(self.state),
-                    "world_size": self.context.world_size,
-                    "rng": rng,
-                    "loss_generator": generators,
-                    "config": self.config.to_dict(),
+                    **position,
                 },
             )
         if as_last:
             self.last_checkpoint = path
         return path
 
+    def _position(self) -> dict[str, Any]:
+        """The pose net, the schedule position and every rank's RNG states, as saved in a
+        checkpoint (every rank must call: the states are gathered)."""
+        broadcast_buffers(self.objective, self.context)
+        return {
+            "pose": self.pose_net.state_dict(),
+            "state": asdict(self.state),
+            "world_size": self.context.world_size,
+            "rng": gather_objects(capture_rng_state(), self.context),
+            "loss_generator": gather_objects(self.loss_generator.get_state(), self.context),
+            "config": self.config.to_dict(),
+        }
+
     def _resume(self, path: Path) -> None:
         checkpoint = load_checkpoint(path, expected_variant=self.config.variant)
         self.model.load_state_dict(checkpoint["model"])
-        self.pose_net.load_state_dict(checkpoint["pose"])
-        self.state = TrainState(**checkpoint["state"])
+        self._restore_position(checkpoint, path)
         if self.state.stage_index > len(self.config.stages):
             raise ValueError(
                 f"checkpoint {path} is past stage {self.state.stage_index}, but the config "
@@ -510,6 +519,12 @@ class Trainer:
                 stacklevel=2,
             )
         self._optimizer_state = checkpoint["optimizer"]
+        self.last_checkpoint = path
+
+    def _restore_position(self, checkpoint: dict[str, Any], path: Path) -> None:
+        """Inverse of :meth:`_position`: pose net, schedule position, this rank's RNG states."""
+        self.pose_net.load_state_dict(checkpoint["pose"])
+        self.state = TrainState(**checkpoint["state"])
         rank = self.context.rank
         saved_world = checkpoint["world_size"]
         if saved_world != self.context.world_size:
@@ -521,4 +536,44 @@ class Trainer:
         source = rank if rank < saved_world else 0
         restore_rng_state(checkpoint["rng"][source])
         self.loss_generator.set_state(checkpoint["loss_generator"][source])
-        self.last_checkpoint = path
+
+    # --- a depth stage shared between variants ---------------------------------------------
+
+    def save_depth_stage(self, path: str | Path) -> Path:
+        """Write the state after the depth stage, which this run must just have finished:
+        the depth network (:meth:`FlowDepthNet.depth_network`), the pose net, the schedule
+        position and the RNG states, without the variant's flow branch. Any variant's run
+        with the same seed, data and depth stage can start from it
+        (:meth:`start_from_depth_stage`): the depth stage trains nothing that differs
+        between the variants."""
+        if self.state.stage_index != 1 or self.config.stages[0].name != "depth":
+            raise ValueError(
+                "save_depth_stage needs a run that has just finished its first stage, the "
+                f"depth stage; this one is at stage index {self.state.stage_index} of "
+                f"{[s.name for s in self.config.stages]}"
+            )
+        path = Path(path)
+        position = self._position()
+        if self.context.is_main:
+            depth = self.model.depth_network().state_dict()
+            save_checkpoint(path, {"variant": DEPTH_STAGE, "depth_network": depth, **position})
+        return path
+
+    def start_from_depth_stage(self, path: str | Path) -> None:
+        """Start at the second stage from a depth stage that :meth:`save_depth_stage` wrote
+        (in any variant's run with this seed, data and depth stage): its depth network, pose
+        net, position and RNG states replace this run's; the flow branch keeps the initial
+        weights this variant's seed gave it."""
+        path = Path(path)
+        checkpoint = load_checkpoint(path, expected_variant=DEPTH_STAGE)
+        saved, ours = checkpoint["config"], self.config.to_dict()
+        differ = [key for key in _DEPTH_STAGE_INPUTS if saved[key] != ours[key]]
+        if saved["stages"][0] != ours["stages"][0]:
+            differ.append("stages.0")
+        if differ:
+            raise ValueError(
+                f"{path} was trained with other {differ} than this run has; a depth stage "
+                "can only start runs that would have trained the same one"
+            )
+        self.model.depth_network().load_state_dict(checkpoint["depth_network"])
+        self._restore_position(checkpoint, path)
