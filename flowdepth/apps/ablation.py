@@ -121,29 +121,11 @@ def run_ablation(
     started = time.perf_counter()
     print(f"{len(variants) * seeds} runs, {jobs} at a time with {threads} torch threads each")
     with _executor(jobs) as executor:
-        depth_stages = list(
-            executor.map(
-                _finished_depth_stage,
-                [dataclasses.replace(base, seed=seed) for seed in range(seeds)],
-                [out / f"depth_stage_seed{seed}" for seed in range(seeds)],
-                [threads] * seeds,
-                [data_dir] * seeds,
-            )
-        )
-        pending = []
-        for variant in variants:
-            for seed in range(seeds):
-                settings = dataclasses.replace(base, variant=variant, seed=seed)
-                run_dir = out / f"run_{variant}_seed{seed}"
-                pending.append(
-                    executor.submit(
-                        _finished_run, settings, run_dir, threads, data_dir, depth_stages[seed]
-                    )
-                )
-        runs: list[dict] = []
-        for future in pending:
-            runs.append(future.result())
-            write_json(out / "ablation.json", {"steps": budget, "seeds": seeds, "runs": runs})
+        try:
+            runs = _train_all(executor, base, variants, seeds, out, threads, data_dir)
+        except BaseException:
+            executor.shutdown(cancel_futures=True)  # not the queued runs after a failure
+            raise
     summary = summarise_runs(runs)
     minutes = (time.perf_counter() - started) / 60
     write_json(
@@ -163,6 +145,49 @@ def run_ablation(
     except ImportError as error:
         print(f"no bubble chart: {error}")
     return summary
+
+
+def _train_all(
+    executor: concurrent.futures.Executor,
+    base: DemoSettings,
+    variants: list[str],
+    seeds: int,
+    out: Path,
+    threads: int,
+    data_dir: Path,
+) -> list[dict]:
+    """The result rows of every variant and seed (variant-major), each seed's runs
+    submitted as soon as its depth stage is there; ``ablation.json`` updated as runs end."""
+    depth_stages = {
+        executor.submit(
+            _finished_depth_stage,
+            dataclasses.replace(base, seed=seed),
+            out / f"depth_stage_seed{seed}",
+            threads,
+            data_dir,
+        ): seed
+        for seed in range(seeds)
+    }
+    runs: dict[concurrent.futures.Future, tuple[str, int]] = {}
+    for finished in concurrent.futures.as_completed(depth_stages):
+        seed = depth_stages[finished]
+        for variant in variants:
+            settings = dataclasses.replace(base, variant=variant, seed=seed)
+            run_dir = out / f"run_{variant}_seed{seed}"
+            future = executor.submit(
+                _finished_run, settings, run_dir, threads, data_dir, finished.result()
+            )
+            runs[future] = (variant, seed)
+    rows: dict[tuple[str, int], dict] = {}
+    for finished in concurrent.futures.as_completed(runs):
+        rows[runs[finished]] = finished.result()
+        done = [rows[key] for key in sorted(rows, key=_run_order(variants))]
+        write_json(out / "ablation.json", {"steps": base.steps, "seeds": seeds, "runs": done})
+    return [rows[key] for key in sorted(rows, key=_run_order(variants))]
+
+
+def _run_order(variants: list[str]):
+    return lambda key: (variants.index(key[0]), key[1])
 
 
 def available_cores() -> int:
