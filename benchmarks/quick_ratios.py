@@ -7,7 +7,9 @@ medians and ratios:
 
 - ``correlation`` forward and forward+backward (2 threads), and the backward op alone at 1 and
   2 threads (thread scaling);
-- ``backward_warp`` forward+backward (C channels, flow ~ 3 px) against ``grid_sample``;
+- ``backward_warp`` forward+backward (C channels, flow ~ 3 px) against ``grid_sample``, and
+  its portable kernel build (``FLOWDEPTH_OPS_CPU_ISA=generic``) against the widest one this
+  CPU runs;
 - ``dual_head_correlation`` (K = 2) fused against the C++ correlation of the materialised
   ``dual_head_product``s, forward and forward+backward.
 
@@ -78,6 +80,24 @@ def no_grad(function):
     return run
 
 
+def with_isa(function, isa: str):
+    """``function`` run with the C++ kernels capped at build ``isa`` (the extension reads
+    FLOWDEPTH_OPS_CPU_ISA on every call)."""
+
+    def run():
+        before = os.environ.get("FLOWDEPTH_OPS_CPU_ISA")
+        os.environ["FLOWDEPTH_OPS_CPU_ISA"] = isa
+        try:
+            return function()
+        finally:
+            if before is None:
+                del os.environ["FLOWDEPTH_OPS_CPU_ISA"]
+            else:
+                os.environ["FLOWDEPTH_OPS_CPU_ISA"] = before
+
+    return run
+
+
 def random(shape, seed, positive=False, grad=False):
     generator = torch.Generator().manual_seed(seed)
     tensor = (
@@ -132,6 +152,7 @@ def measure_case(level: str, batch: int, rounds: int, block: int) -> dict:
         {
             "cpp": forward_backward(lambda: cpp_warp(f2, flow), f2, flow),
             "ref": forward_backward(lambda: reference.backward_warp(f2, flow), f2, flow),
+            "generic": with_isa(forward_backward(lambda: cpp_warp(f2, flow), f2, flow), "generic"),
         },
         rounds,
         block,
@@ -166,8 +187,9 @@ def markdown(rows: list[dict]) -> str:
     lines = [
         "| case | corr fwd C++ / ref (ms) | × | corr fwd+bwd C++ / ref (ms) | × "
         "| corr bwd 1t → 2t (ms) | 2t/1t | warp fwd+bwd C++ / ref (ms) | × "
+        "| warp fwd+bwd portable build (ms) | × "
         "| dual-head fwd fused / mat. (ms) | × | dual-head fwd+bwd fused / mat. (ms) | × |",
-        "|" + "---|" * 13,
+        "|" + "---|" * 15,
     ]
     for r in rows:
         lines.append(
@@ -180,6 +202,7 @@ def markdown(rows: list[dict]) -> str:
             f"| {r['corr_bwd_2t'] / r['corr_bwd_1t']:.2f} "
             f"| {ms(r['warp_cpp'])} / {ms(r['warp_ref'])} "
             f"| {r['warp_ref'] / r['warp_cpp']:.2f}× "
+            f"| {ms(r['warp_generic'])} | {r['warp_generic'] / r['warp_cpp']:.2f}× "
             f"| {ms(r['dual_fused_fwd'])} / {ms(r['dual_mat_fwd'])} "
             f"| {r['dual_mat_fwd'] / r['dual_fused_fwd']:.2f}× "
             f"| {ms(r['dual_fused_fwd_bwd'])} / {ms(r['dual_mat_fwd_bwd'])} "

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import platform
 import subprocess
 import sys
 import textwrap
@@ -154,3 +155,21 @@ def assert_matches_reference(fn, reference_fn, tensors, extra_args=(), dtype=tor
         torch.testing.assert_close(
             grad, expected_grad, **tolerances(dtype), msg=lambda m, n=name: f"grad {n}: {m}"
         )
+
+
+ISA_ORDER = ("generic", "avx2", "avx512")
+
+
+def widest_isa_of_this_cpu() -> str:
+    """The widest kernel build this CPU can run, from the flags the kernel dispatch checks, as
+    /proc/cpuinfo lists them (not as the extension sees them)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return "generic"
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        pytest.skip("needs /proc/cpuinfo to know which instructions this CPU has")
+    flags = set(next(line for line in text.splitlines() if line.startswith("flags")).split())
+    if not {"avx2", "fma"} <= flags:
+        return "generic"
+    return "avx512" if {"avx512f", "avx512vl", "avx512bw", "avx512dq"} <= flags else "avx2"

@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import platform
-from pathlib import Path
-
 import pytest
 import torch
 from ops_samples import (
     CPP_BUILT,
+    ISA_ORDER,
     assert_matches_reference,
     make,
     require_cpp,
     run_python,
     use_backend,
+    widest_isa_of_this_cpu,
 )
 
 import flowdepth_ops
@@ -138,24 +137,6 @@ def test_bfloat16_accumulates_in_float32():
     with use_backend("cpp"):
         out = flowdepth_ops.correlation(f1, f2, 0)
     assert torch.equal(out, torch.full_like(out, 1 + 2**-7))
-
-
-ISA_ORDER = ("generic", "avx2", "avx512")
-
-
-def widest_isa_of_this_cpu() -> str:
-    """The widest kernel build this CPU can run, from the flags the kernel dispatch checks, as
-    /proc/cpuinfo lists them (not as the extension sees them)."""
-    if platform.machine().lower() not in ("x86_64", "amd64"):
-        return "generic"
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        pytest.skip("needs /proc/cpuinfo to know which instructions this CPU has")
-    flags = set(next(line for line in text.splitlines() if line.startswith("flags")).split())
-    if not {"avx2", "fma"} <= flags:
-        return "generic"
-    return "avx512" if {"avx512f", "avx512vl", "avx512bw", "avx512dq"} <= flags else "avx2"
 
 
 @pytest.mark.parametrize("isa", ISA_ORDER)

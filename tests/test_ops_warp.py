@@ -7,7 +7,16 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-from ops_samples import CPP_BUILT, assert_matches_reference, make, require_cpp, use_backend
+from ops_samples import (
+    CPP_BUILT,
+    ISA_ORDER,
+    assert_matches_reference,
+    make,
+    require_cpp,
+    run_python,
+    use_backend,
+    widest_isa_of_this_cpu,
+)
 
 import flowdepth_ops
 from flowdepth.data import flow_io, images
@@ -226,3 +235,46 @@ def test_cpp_backward_computes_only_the_gradients_asked_for(padding_mode):
         trained = flow.clone().requires_grad_(True)
         (grad * flowdepth_ops.backward_warp(image, trained, padding_mode)).sum().backward()
     assert torch.equal(trained.grad, both[1])
+
+
+@pytest.mark.parametrize("isa", ISA_ORDER)
+def test_every_warp_kernel_build_matches_reference(isa):
+    """FLOWDEPTH_OPS_CPU_ISA caps the backward-warp kernel build (portable / AVX2 / AVX-512)
+    as it does the correlation's: each matches the reference in float32 and float64, zeros and
+    border padding, at odd widths with flows that leave the image, for the forward and each
+    half of the backward; the extension reports the build that ran (the requested one, or the
+    widest this CPU has)."""
+    require_cpp()
+    widest = widest_isa_of_this_cpu()
+    expected = ISA_ORDER[min(ISA_ORDER.index(isa), ISA_ORDER.index(widest))]
+    done = run_python(
+        f"""
+        import torch, flowdepth_ops
+        from flowdepth_ops import reference
+
+        def ran():
+            variant = torch.ops.flowdepth_ops._last_kernel_isa()
+            assert variant == {expected!r}, f"ran the {{variant}} kernels, expected {expected}"
+
+        torch.manual_seed(0)
+        for dtype, tol in [(torch.float32, 1e-5), (torch.float64, 1e-12)]:
+            for shape in [(2, 5, 7, 21), (1, 11, 9, 37)]:
+                for mode in ("zeros", "border"):
+                    x = torch.randn(*shape, dtype=dtype, requires_grad=True)
+                    flow = (4 * torch.randn(shape[0], 2, *shape[2:], dtype=dtype)).requires_grad_()
+                    out = flowdepth_ops.backward_warp(x, flow, mode)
+                    ran()
+                    want = reference.backward_warp(x, flow, mode)
+                    torch.testing.assert_close(out, want, rtol=tol, atol=tol)
+                    weight = torch.randn_like(out)
+                    for inputs in [(x, flow), (x,), (flow,)]:
+                        grads = torch.autograd.grad(out, inputs, weight, retain_graph=True)
+                        ran()
+                        wants = torch.autograd.grad(want, inputs, weight, retain_graph=True)
+                        for g, w in zip(grads, wants):
+                            torch.testing.assert_close(g, w, rtol=tol, atol=tol)
+        print("ok")
+        """,
+        env={"FLOWDEPTH_OPS_CPU_ISA": isa},
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]

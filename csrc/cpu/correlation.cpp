@@ -16,7 +16,6 @@
 #include <torch/library.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -26,7 +25,7 @@
 
 #include "common.h"
 #include "correlation_geometry.h"
-#include "kernel_info.h"
+#include "isa.h"
 
 namespace flowdepth_ops {
 namespace {
@@ -36,8 +35,7 @@ namespace generic {
 #include "correlation_kernels.inc"
 }  // namespace generic
 
-#if defined(__GNUC__) && defined(__x86_64__)
-#define FLOWDEPTH_OPS_HAVE_X86_VARIANTS 1
+#ifdef FLOWDEPTH_OPS_HAVE_X86_VARIANTS
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
 namespace avx2 {
@@ -53,55 +51,6 @@ namespace avx512 {
 #include "correlation_kernels.inc"
 }  // namespace avx512
 #pragma GCC pop_options
-#endif
-
-enum class Isa { kGeneric, kAvx2, kAvx512 };
-
-// The widest kernel variant this CPU runs, capped by FLOWDEPTH_OPS_CPU_ISA ("generic", "avx2"
-// or "avx512"; read on every call, for tests and comparisons).
-Isa kernel_isa() {
-#ifdef FLOWDEPTH_OPS_HAVE_X86_VARIANTS
-  static const Isa supported = [] {
-    if (!__builtin_cpu_supports("avx2") || !__builtin_cpu_supports("fma")) return Isa::kGeneric;
-    const bool avx512 = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
-                        __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq");
-    return avx512 ? Isa::kAvx512 : Isa::kAvx2;
-  }();
-  const char* requested = std::getenv("FLOWDEPTH_OPS_CPU_ISA");
-  Isa cap = Isa::kAvx512;
-  if (requested != nullptr && std::strcmp(requested, "generic") == 0) cap = Isa::kGeneric;
-  if (requested != nullptr && std::strcmp(requested, "avx2") == 0) cap = Isa::kAvx2;
-  return std::min(supported, cap);
-#else
-  return Isa::kGeneric;
-#endif
-}
-
-// The variant the latest kernel call ran, -1 for none since the last query: what
-// last_kernel_isa() reports, so tests can tell which build of the kernels they checked.
-std::atomic<int> last_isa{-1};
-
-void ran(Isa isa) { last_isa.store(static_cast<int>(isa), std::memory_order_relaxed); }
-
-#ifdef FLOWDEPTH_OPS_HAVE_X86_VARIANTS
-#define FLOWDEPTH_OPS_KERNEL(name, ...) \
-  switch (kernel_isa()) {               \
-    case Isa::kAvx512:                  \
-      ran(Isa::kAvx512);                \
-      avx512::name(__VA_ARGS__);        \
-      break;                            \
-    case Isa::kAvx2:                    \
-      ran(Isa::kAvx2);                  \
-      avx2::name(__VA_ARGS__);          \
-      break;                            \
-    default:                            \
-      ran(Isa::kGeneric);               \
-      generic::name(__VA_ARGS__);       \
-  }
-#else
-#define FLOWDEPTH_OPS_KERNEL(name, ...) \
-  ran(Isa::kGeneric);                   \
-  generic::name(__VA_ARGS__)
 #endif
 
 CorrelationGeometry check_correlation_args(const at::Tensor& f1, const at::Tensor& f2,
@@ -240,19 +189,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
 }
 
 }  // namespace
-
-std::string last_kernel_isa() {
-  switch (last_isa.exchange(-1, std::memory_order_relaxed)) {
-    case static_cast<int>(Isa::kAvx512):
-      return "avx512";
-    case static_cast<int>(Isa::kAvx2):
-      return "avx2";
-    case static_cast<int>(Isa::kGeneric):
-      return "generic";
-    default:
-      return "none";
-  }
-}
 
 TORCH_LIBRARY_IMPL(flowdepth_ops, CPU, m) {
   m.impl("correlation_forward", &correlation_forward_cpu);

@@ -1,12 +1,13 @@
-// Diagnostics of the correlation kernels as they run.
+// Diagnostics of the CPU kernels as they run.
 #pragma once
 
 #include <string>
 
 namespace flowdepth_ops {
 
-// The kernel build ("generic", "avx2" or "avx512") that the latest correlation-family kernel
-// call ran, or "none" when none ran since the previous query; each query forgets the answer.
+// The kernel build ("generic", "avx2" or "avx512") that the latest correlation-family or
+// backward-warp kernel call ran, or "none" when none ran since the previous query; each query
+// forgets the answer.
 std::string last_kernel_isa();
 
 }  // namespace flowdepth_ops

@@ -52,9 +52,9 @@ DESCRIPTIONS = {
     "VI": "IV + dual-head",
 }
 QUICK_STEPS = (20, 20, 10)
-# 6 variants x 3 seeds in ~2 h on a 2-core Sapphire Rapids VM: ~0.6 / 1.7 / 2.1 s per depth /
-# flow / F2D step at 64x192, batch 4 (the matching term makes a flow step ~1.3x as long),
-# plus ~20 s of evaluation -> ~410 s per run. A 2-core AMD EPYC VM takes about 2.3x as long.
+# 6 variants x 3 seeds: 3 depth stages of 150 steps, then 18 runs of 140 + 30 steps, 2 at a
+# time on 1 thread each (~7.3 s a flow step side by side at 64x192, batch 4, on a 2-core EPYC
+# VM): ~3.5 h there, ~1.5 h on a 2-core Sapphire Rapids VM (a step ~2.3x as fast).
 FULL_STEPS = (150, 140, 30)
 CHECKPOINT_EVERY = 50
 # The network each seed's shared depth stage is trained in.
