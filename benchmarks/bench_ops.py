@@ -350,3 +350,23 @@ def test_quick_ratios_script_runs(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| L3 B=1 |" in printed
     assert len(json.loads((tmp_path / "q.json").read_text())["rows"]) == 1
+
+
+def test_roofline_script_runs(tmp_path, capsys):
+    """``roofline.py`` runs every op and pass with its floors and writes the rows."""
+    if _dispatch.CPP.implementation("correlation") is None:
+        pytest.skip("flowdepth_ops._C is not built")
+    import roofline
+
+    threads = torch.get_num_threads()
+    out = tmp_path / "roofline.json"
+    try:
+        arguments = ["--levels", "L6", "--batches", "1", "--seconds", "0.001", "--json", str(out)]
+        assert roofline.main(arguments) == 0
+    finally:
+        torch.set_num_threads(threads)
+    assert "| correlation | forward | L6 | 1 |" in capsys.readouterr().out
+    rows = json.loads(out.read_text())["rows"]
+    ops = {row["op"] for row in rows}
+    assert {"correlation", "backward_warp", "dual_head_correlation", "warp_correlation"} <= ops
+    assert all(row["times_floor"] > 0 and row["bytes"] > 0 for row in rows)
