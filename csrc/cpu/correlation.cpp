@@ -89,21 +89,31 @@ at::Tensor correlation_forward_cpu(const at::Tensor& f1, const at::Tensor& f2,
   return out;
 }
 
-// (grad_f1, grad_f2) of sum(grad * weight * corr(f1, f2)) for contiguous float32/float64
-// tensors; `weight` is undefined (no weighting) or has the shape of `grad`.
+// The correlation gradients of `grad` (contiguous, float32/float64) for each term of
+// f1_terms (term.other = f2, term.out = grad_f1) and of f2_terms (term.other = f1,
+// term.out = grad_f2): one pass over grad per side, whatever the number of terms.
+template <typename scalar_t>
+void run_gradient_terms(const at::Tensor& grad, const std::vector<GradientTerm<scalar_t>>& f1_terms,
+                        const std::vector<GradientTerm<scalar_t>>& f2_terms,
+                        const CorrelationGeometry& g) {
+  const scalar_t* go = grad.const_data_ptr<scalar_t>();
+  const int64_t count = static_cast<int64_t>(f1_terms.size());
+  FLOWDEPTH_OPS_KERNEL(correlation_grad_f1_kernel<scalar_t>, go, f1_terms.data(), count, g);
+  FLOWDEPTH_OPS_KERNEL(correlation_grad_f2_kernel<scalar_t>, go, f2_terms.data(), count, g);
+}
+
+// (grad_f1, grad_f2) of sum(grad * corr(f1, f2)) for contiguous float32/float64 tensors.
 std::tuple<at::Tensor, at::Tensor> correlation_gradients(const at::Tensor& grad,
-                                                         const at::Tensor& weight,
                                                          const at::Tensor& f1, const at::Tensor& f2,
                                                          const CorrelationGeometry& g) {
   auto grad_f1 = at::empty(f1.sizes(), f1.options());
   auto grad_f2 = at::empty(f2.sizes(), f2.options());
   if (grad_f1.numel() == 0) return {grad_f1, grad_f2};
   AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "correlation_gradients", [&] {
-    const scalar_t* w = weight.defined() ? weight.const_data_ptr<scalar_t>() : nullptr;
-    FLOWDEPTH_OPS_KERNEL(correlation_grad_f1_kernel<scalar_t>, grad.const_data_ptr<scalar_t>(), w,
-                         f2.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), g);
-    FLOWDEPTH_OPS_KERNEL(correlation_grad_f2_kernel<scalar_t>, grad.const_data_ptr<scalar_t>(), w,
-                         f1.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), g);
+    const int64_t C = g.channels;
+    run_gradient_terms<scalar_t>(
+        grad, {{nullptr, f2.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), C}},
+        {{nullptr, f1.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), C}}, g);
   });
   return {grad_f1, grad_f2};
 }
@@ -125,8 +135,7 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cpu(const at::Tensor& gr
                                  max_displacement, dilation_patch);
     return {grad_f1.to(at::kBFloat16), grad_f2.to(at::kBFloat16)};
   }
-  return correlation_gradients(grad_output.contiguous(), at::Tensor(), f1.contiguous(),
-                               f2.contiguous(), g);
+  return correlation_gradients(grad_output.contiguous(), f1.contiguous(), f2.contiguous(), g);
 }
 
 // (out, feature_cost): out = corr(f1, f2) * corr(m1, m2); feature_cost = corr(f1, f2) when
@@ -158,8 +167,9 @@ std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
 // Gradients of dual_head_correlation: d(cf * cm) = cm * d(cf) + cf * d(cm), i.e. the correlation
 // backward of (f1, f2) with the gradient weighted by the mask cost volume and that of (m1, m2)
 // weighted by the feature cost volume, the weights applied as the gradient rows are read (no
-// grad * cost temporaries). `feature_cost` is the forward's, or empty to recompute it; the mask
-// cost (K channels) is recomputed.
+// grad * cost temporaries) and both weighted terms taken from one read of the gradient per
+// side. `feature_cost` is the forward's, or empty to recompute it; the mask cost (K channels)
+// is recomputed.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation_backward_cpu(
     const at::Tensor& grad_output, const at::Tensor& f1, const at::Tensor& m1, const at::Tensor& f2,
     const at::Tensor& m2, const at::Tensor& feature_cost, int64_t max_displacement,
@@ -178,13 +188,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
                     feature_cost.sizes());
   const auto a = f1.contiguous(), b = f2.contiguous();
   const auto ma = m1.contiguous(), mb = m2.contiguous();
+  auto grad_f1 = at::empty(a.sizes(), a.options()), grad_f2 = at::empty(b.sizes(), b.options());
+  auto grad_m1 = at::empty(ma.sizes(), ma.options()), grad_m2 = at::empty(mb.sizes(), mb.options());
+  if (grad_f1.numel() == 0 && grad_m1.numel() == 0) return {grad_f1, grad_m1, grad_f2, grad_m2};
   const auto feature_volume = saved
                                   ? feature_cost.contiguous()
                                   : correlation_forward_cpu(a, b, max_displacement, dilation_patch);
   const auto mask_cost = correlation_forward_cpu(ma, mb, max_displacement, dilation_patch);
   const auto go = grad_output.contiguous();
-  auto [grad_f1, grad_f2] = correlation_gradients(go, mask_cost, a, b, gf);
-  auto [grad_m1, grad_m2] = correlation_gradients(go, feature_volume, ma, mb, gm);
+  AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "dual_head_correlation_backward_cpu", [&] {
+    const scalar_t* by_mask = mask_cost.const_data_ptr<scalar_t>();
+    const scalar_t* by_feature = feature_volume.const_data_ptr<scalar_t>();
+    const int64_t C = gf.channels, K = gm.channels;
+    run_gradient_terms<scalar_t>(
+        go,
+        {{by_mask, b.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), C},
+         {by_feature, mb.const_data_ptr<scalar_t>(), grad_m1.mutable_data_ptr<scalar_t>(), K}},
+        {{by_mask, a.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), C},
+         {by_feature, ma.const_data_ptr<scalar_t>(), grad_m2.mutable_data_ptr<scalar_t>(), K}},
+        gf);
+  });
   return {grad_f1, grad_m1, grad_f2, grad_m2};
 }
 

@@ -21,4 +21,17 @@ struct CorrelationGeometry {
   int64_t row_shift(int64_t i) const { return (i - max_displacement) * dilation_patch; }
 };
 
+// One term of a correlation gradient, the gradient of sum(grad * weight * corr(a, b)) / channels
+// with respect to one operand: `other` is the other operand and `out` receives the gradient
+// (`channels` planes per sample each), `weight` is null or has the shape of grad. The plain
+// correlation has one term per gradient kernel; the dual-head one two (features weighted by the
+// mask cost, masks by the feature cost), which the kernels compute from one read of grad.
+template <typename scalar_t>
+struct GradientTerm {
+  const scalar_t* weight;
+  const scalar_t* other;
+  scalar_t* out;
+  int64_t channels;
+};
+
 }  // namespace flowdepth_ops

@@ -360,74 +360,91 @@ inline void accumulate_channel_block(scalar_t* const* dst, const scalar_t* const
 }
 
 // grad_f1[b, c, y, x] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f2[b, c, y + dy_i, x + dx_j]
-// Channels kChannelBlock at a time; a block's missing channels write to a scratch row.
-// `weight` (null, or the shape of grad) multiplies grad element-wise as it is read: the
-// gradient of sum(grad * weight * out) without forming grad * weight.
+// for each of the `count` terms (term.other = f2, term.out = grad_f1, term.weight multiplying
+// grad element-wise as it is read: the gradient of sum(grad * weight * out) without forming
+// grad * weight). Each task reads its rows of grad once for all the terms. Channels
+// kChannelBlock at a time; a block's missing channels write to a scratch row.
 template <typename scalar_t>
-void correlation_grad_f1_kernel(const scalar_t* grad, const scalar_t* weight, const scalar_t* f2,
-                                scalar_t* grad_f1, const CorrelationGeometry& g) {
-  const int64_t D = g.size(), W = g.width, H = g.height, C = g.channels;
+void correlation_grad_f1_kernel(const scalar_t* grad, const GradientTerm<scalar_t>* terms,
+                                int64_t count, const CorrelationGeometry& g) {
+  const int64_t D = g.size(), W = g.width, H = g.height;
   const int64_t PW = g.padded_width();
-  const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
-  const int64_t work = std::max<int64_t>(1, D * D * C * W);
+  int64_t channels = 0;
+  for (int64_t t = 0; t < count; ++t) channels += terms[t].channels;
+  const int64_t work = std::max<int64_t>(1, D * D * channels * W);
   std::vector<int64_t> b_offset(D);
   for (int64_t j = 0; j < D; ++j) b_offset[j] = g.column_offset(j);
   at::parallel_for(0, g.batch * H, row_grain(work), [&](int64_t begin, int64_t end) {
-    std::vector<scalar_t> padded(kChannelBlock * PW), scratch(W);
-    std::vector<scalar_t> weighted(weight != nullptr ? D * W : 0);
+    std::vector<scalar_t> padded(kChannelBlock * PW), scratch(W), weighted(D * W);
     std::vector<const scalar_t*> a(D);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
       const scalar_t* gb = grad + b * D * D * g.plane() + y * W;
-      const scalar_t* wb = weight != nullptr ? weight + b * D * D * g.plane() + y * W : nullptr;
-      const scalar_t* f2b = f2 + b * C * g.plane();
-      scalar_t* gf1b = grad_f1 + b * C * g.plane() + y * W;
-      for (int64_t c = 0; c < C; ++c) std::fill(gf1b + c * g.plane(), gf1b + c * g.plane() + W, 0);
+      for (int64_t t = 0; t < count; ++t) {
+        const int64_t C = terms[t].channels;
+        scalar_t* out = terms[t].out + b * C * g.plane() + y * W;
+        for (int64_t c = 0; c < C; ++c) std::fill(out + c * g.plane(), out + c * g.plane() + W, 0);
+      }
       for (int64_t i = 0; i < D; ++i) {
         const int64_t y2 = y + g.row_shift(i);
         const bool inside = y2 >= 0 && y2 < H;
-        for (int64_t j = 0; j < D; ++j) {
-          const int64_t at = (i * D + j) * g.plane();
-          if (wb == nullptr) {
-            a[j] = gb + at;
-            continue;
+        for (int64_t t = 0; t < count; ++t) {
+          const auto& term = terms[t];
+          const int64_t C = term.channels;
+          const scalar_t* wb =
+              term.weight != nullptr ? term.weight + b * D * D * g.plane() + y * W : nullptr;
+          const scalar_t* f2b = term.other + b * C * g.plane();
+          scalar_t* gf1b = term.out + b * C * g.plane() + y * W;
+          for (int64_t j = 0; j < D; ++j) {
+            const int64_t at = (i * D + j) * g.plane();
+            if (wb == nullptr) {
+              a[j] = gb + at;
+              continue;
+            }
+            scalar_t* product = weighted.data() + j * W;
+            for (int64_t x = 0; x < W; ++x) product[x] = gb[at + x] * wb[at + x];
+            a[j] = product;
           }
-          scalar_t* product = weighted.data() + j * W;
-          for (int64_t x = 0; x < W; ++x) product[x] = gb[at + x] * wb[at + x];
-          a[j] = product;
-        }
-        for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
-          scalar_t* dst[kChannelBlock];
-          const scalar_t* rows[kChannelBlock];
-          for (int64_t k = 0; k < kChannelBlock; ++k) {
-            const int64_t c = c0 + k;
-            const bool real = c < C;
-            fill_padded_row(padded.data() + k * PW,
-                            real && inside ? f2b + c * g.plane() + y2 * W : nullptr, g);
-            dst[k] = real ? gf1b + c * g.plane() : scratch.data();
-            rows[k] = padded.data() + k * PW;
+          for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
+            scalar_t* dst[kChannelBlock];
+            const scalar_t* rows[kChannelBlock];
+            for (int64_t k = 0; k < kChannelBlock; ++k) {
+              const int64_t c = c0 + k;
+              const bool real = c < C;
+              fill_padded_row(padded.data() + k * PW,
+                              real && inside ? f2b + c * g.plane() + y2 * W : nullptr, g);
+              dst[k] = real ? gf1b + c * g.plane() : scratch.data();
+              rows[k] = padded.data() + k * PW;
+            }
+            accumulate_channel_block(dst, a.data(), rows, b_offset.data(), D, W);
           }
-          accumulate_channel_block(dst, a.data(), rows, b_offset.data(), D, W);
         }
       }
-      for (int64_t c = 0; c < C; ++c) {
-        scalar_t* dst = gf1b + c * g.plane();
-        for (int64_t x = 0; x < W; ++x) dst[x] /= norm;
+      for (int64_t t = 0; t < count; ++t) {
+        const int64_t C = terms[t].channels;
+        const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
+        scalar_t* out = terms[t].out + b * C * g.plane() + y * W;
+        for (int64_t c = 0; c < C; ++c) {
+          scalar_t* dst = out + c * g.plane();
+          for (int64_t x = 0; x < W; ++x) dst[x] /= norm;
+        }
       }
     }
   });
 }
 
 // grad_f2[b, c, y2, x2] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f1[b, c, y, x]
-// with (y, x) = (y2 - dy_i, x2 - dx_j) inside the image. Gathered per output row of grad_f2.
-// `weight` as in correlation_grad_f1_kernel.
+// with (y, x) = (y2 - dy_i, x2 - dx_j) inside the image, for each term (term.other = f1,
+// term.out = grad_f2, term.weight as in correlation_grad_f1_kernel). Gathered per output row of
+// grad_f2; each task reads the grad rows it needs once for all the terms.
 template <typename scalar_t>
-void correlation_grad_f2_kernel(const scalar_t* grad, const scalar_t* weight, const scalar_t* f1,
-                                scalar_t* grad_f2, const CorrelationGeometry& g) {
-  const int64_t D = g.size(), W = g.width, H = g.height, C = g.channels;
+void correlation_grad_f2_kernel(const scalar_t* grad, const GradientTerm<scalar_t>* terms,
+                                int64_t count, const CorrelationGeometry& g) {
+  const int64_t D = g.size(), W = g.width, H = g.height;
   const int64_t PW = g.padded_width(), R = g.reach();
-  const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
-  const int64_t work = std::max<int64_t>(1, D * D * C * W);
+  int64_t channels = 0;
+  for (int64_t t = 0; t < count; ++t) channels += terms[t].channels;
+  const int64_t work = std::max<int64_t>(1, D * D * channels * W);
   // x = x2 - dx_j sits at padded index R + x = x2 + (2R - column_offset(j)).
   std::vector<int64_t> offset(D);
   for (int64_t j = 0; j < D; ++j) offset[j] = 2 * R - g.column_offset(j);
@@ -437,36 +454,50 @@ void correlation_grad_f2_kernel(const scalar_t* grad, const scalar_t* weight, co
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y2 = row % H;
       const scalar_t* gb = grad + b * D * D * g.plane();
-      const scalar_t* wb = weight != nullptr ? weight + b * D * D * g.plane() : nullptr;
-      const scalar_t* f1b = f1 + b * C * g.plane();
-      scalar_t* gf2b = grad_f2 + b * C * g.plane() + y2 * W;
-      for (int64_t c = 0; c < C; ++c) std::fill(gf2b + c * g.plane(), gf2b + c * g.plane() + W, 0);
+      for (int64_t t = 0; t < count; ++t) {
+        const int64_t C = terms[t].channels;
+        scalar_t* out = terms[t].out + b * C * g.plane() + y2 * W;
+        for (int64_t c = 0; c < C; ++c) std::fill(out + c * g.plane(), out + c * g.plane() + W, 0);
+      }
       for (int64_t i = 0; i < D; ++i) {
         const int64_t y = y2 - g.row_shift(i);
         if (y < 0 || y >= H) continue;
-        for (int64_t j = 0; j < D; ++j) {
-          const int64_t at = (i * D + j) * g.plane() + y * W;
-          fill_padded_product(grad_rows.data() + j * PW, gb + at, wb != nullptr ? wb + at : nullptr,
-                              g);
-          a[j] = grad_rows.data() + j * PW + offset[j];
-        }
-        for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
-          scalar_t* dst[kChannelBlock];
-          const scalar_t* rows[kChannelBlock];
-          for (int64_t k = 0; k < kChannelBlock; ++k) {
-            const int64_t c = c0 + k;
-            const bool real = c < C;
-            fill_padded_row(f1_rows_padded.data() + k * PW,
-                            real ? f1b + c * g.plane() + y * W : nullptr, g);
-            dst[k] = real ? gf2b + c * g.plane() : scratch.data();
-            rows[k] = f1_rows_padded.data() + k * PW;
+        for (int64_t t = 0; t < count; ++t) {
+          const auto& term = terms[t];
+          const int64_t C = term.channels;
+          const scalar_t* wb =
+              term.weight != nullptr ? term.weight + b * D * D * g.plane() : nullptr;
+          const scalar_t* f1b = term.other + b * C * g.plane();
+          scalar_t* gf2b = term.out + b * C * g.plane() + y2 * W;
+          for (int64_t j = 0; j < D; ++j) {
+            const int64_t at = (i * D + j) * g.plane() + y * W;
+            fill_padded_product(grad_rows.data() + j * PW, gb + at,
+                                wb != nullptr ? wb + at : nullptr, g);
+            a[j] = grad_rows.data() + j * PW + offset[j];
           }
-          accumulate_channel_block(dst, a.data(), rows, offset.data(), D, W);
+          for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
+            scalar_t* dst[kChannelBlock];
+            const scalar_t* rows[kChannelBlock];
+            for (int64_t k = 0; k < kChannelBlock; ++k) {
+              const int64_t c = c0 + k;
+              const bool real = c < C;
+              fill_padded_row(f1_rows_padded.data() + k * PW,
+                              real ? f1b + c * g.plane() + y * W : nullptr, g);
+              dst[k] = real ? gf2b + c * g.plane() : scratch.data();
+              rows[k] = f1_rows_padded.data() + k * PW;
+            }
+            accumulate_channel_block(dst, a.data(), rows, offset.data(), D, W);
+          }
         }
       }
-      for (int64_t c = 0; c < C; ++c) {
-        scalar_t* dst = gf2b + c * g.plane();
-        for (int64_t x = 0; x < W; ++x) dst[x] /= norm;
+      for (int64_t t = 0; t < count; ++t) {
+        const int64_t C = terms[t].channels;
+        const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
+        scalar_t* out = terms[t].out + b * C * g.plane() + y2 * W;
+        for (int64_t c = 0; c < C; ++c) {
+          scalar_t* dst = out + c * g.plane();
+          for (int64_t x = 0; x < W; ++x) dst[x] /= norm;
+        }
       }
     }
   });
