@@ -196,6 +196,11 @@ def _add_ablation(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="runs trained at once in separate processes (default: 2 on 2 or more cores)",
     )
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="train nothing: write the table from the runs already finished in --out",
+    )
     p.set_defaults(func=_run_ablation)
 
 
@@ -210,6 +215,7 @@ def _run_ablation(args: argparse.Namespace) -> None:
         seeds=args.seeds,
         threads=args.threads,
         jobs=args.jobs,
+        report_only=args.report_only,
     )
 
 

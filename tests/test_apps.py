@@ -378,3 +378,21 @@ def test_ablation_keeps_finished_runs_and_resumes_cut_off_ones(tmp_path, capsys)
     other_budget = run_ablation(tmp_path, variants=["I"], steps=2, seeds=1, sizes=TINY, **ONE_JOB)
     assert "kept the result" not in capsys.readouterr().out
     assert other_budget[0]["abs_rel"] != first[0]["abs_rel"]
+
+
+def test_ablation_report_only_writes_the_table_of_the_finished_runs(tmp_path, capsys):
+    """--report-only trains nothing: the table holds the runs that have finished, each variant
+    with the seeds it has, and says so; a folder without any finished run is an error."""
+    torch.set_num_threads(1)
+    trained = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY, **ONE_JOB)
+    capsys.readouterr()
+    settings = dict(steps=1, sizes=TINY, report_only=True)
+    report = run_ablation(tmp_path, variants=["I", "V"], seeds=2, **settings)
+    printed = capsys.readouterr().out
+    assert "variant I seed 1: no finished run" in printed and "variant V seed 0" in printed
+    assert "== variant" not in printed and "depth stage" not in printed  # nothing trained
+    assert [row["model"] for row in report] == ["I"] and report[0]["runs"] == 1
+    assert report[0]["epe"] == trained[0]["epe"]
+    assert "Runs per variant: I 1." in (tmp_path / "ablation.md").read_text()
+    with pytest.raises(ValueError, match="no finished run"):
+        run_ablation(tmp_path, variants=["I"], seeds=1, steps=2, sizes=TINY, report_only=True)

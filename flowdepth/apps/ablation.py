@@ -84,9 +84,14 @@ def run_ablation(
     threads: int | None = None,
     jobs: int | None = None,
     sizes: DemoSettings | None = None,
+    report_only: bool = False,
 ) -> list[dict]:
     """Train + evaluate each variant with each seed on the same data and step budget, reusing
     the results of runs already finished in ``out_dir`` with the same settings.
+
+    ``report_only``: train nothing; write the table and the findings from the runs already
+    finished in ``out_dir`` (a variant then has as many seeds as have finished, the table's
+    ``runs`` line says how many), e.g. to look at a table that is still being built.
 
     Each seed's depth stage is trained once and starts every variant's flow stage
     (:func:`_finished_depth_stage`): the depth stage trains the same network in every variant.
@@ -114,20 +119,49 @@ def run_ablation(
     budget = QUICK_STEPS if quick else FULL_STEPS
     if steps is not None:
         budget = (steps, steps, max(1, steps // 3))
-    torch.set_flush_denormal(True)
     out = Path(out_dir)
     base = dataclasses.replace(sizes or DemoSettings(), steps=budget, seed=0)
-    data_dir = prepare_synthetic_data(out / "data", base)
     started = time.perf_counter()
-    print(f"{len(variants) * seeds} runs, {jobs} at a time with {threads} torch threads each")
-    with _executor(jobs) as executor:
-        try:
-            runs = _train_all(executor, base, variants, seeds, out, threads, data_dir)
-        except BaseException:
-            executor.shutdown(cancel_futures=True)  # not the queued runs after a failure
-            raise
-    summary = summarise_runs(runs)
+    if report_only:
+        runs = _kept_runs(base, variants, seeds, out)
+    else:
+        torch.set_flush_denormal(True)
+        data_dir = prepare_synthetic_data(out / "data", base)
+        print(f"{len(variants) * seeds} runs, {jobs} at a time with {threads} torch threads each")
+        with _executor(jobs) as executor:
+            try:
+                runs = _train_all(executor, base, variants, seeds, out, threads, data_dir)
+            except BaseException:
+                executor.shutdown(cancel_futures=True)  # not the queued runs after a failure
+                raise
     minutes = (time.perf_counter() - started) / 60
+    if report_only:  # the runs' own training and evaluation time, one after the other
+        minutes = sum(run.get("train_minutes", 0.0) for run in runs)
+    return _write_report(out, base, seeds, minutes, runs)
+
+
+def _kept_runs(base: DemoSettings, variants: list[str], seeds: int, out: Path) -> list[dict]:
+    """The result rows of the runs already finished in ``out`` with these settings."""
+    runs = []
+    for variant in variants:
+        for seed in range(seeds):
+            settings = dataclasses.replace(base, variant=variant, seed=seed)
+            kept = _kept_result(out / f"run_{variant}_seed{seed}", _run_key(settings))
+            if kept is None:
+                print(f"   variant {variant} seed {seed}: no finished run in {out}")
+            else:
+                runs.append(kept)
+    if not runs:
+        raise ValueError(f"{out} holds no finished run with these settings")
+    return runs
+
+
+def _write_report(
+    out: Path, base: DemoSettings, seeds: int, minutes: float, runs: list[dict]
+) -> list[dict]:
+    """Table I, the findings and the bubble chart of ``runs`` into ``out``; the summary rows."""
+    budget = base.steps
+    summary = summarise_runs(runs)
     write_json(
         out / "ablation.json",
         {"steps": budget, "seeds": seeds, "minutes": minutes, "runs": runs, "summary": summary},
@@ -273,7 +307,7 @@ def _finished_run(
     """The result row of one run: kept from an earlier call with the same settings, or
     trained from ``depth_stage`` (resumed from its last checkpoint when one is there) and
     evaluated now."""
-    key = _settings_key(settings, depth_stage="shared by the variants of a seed")
+    key = _run_key(settings)
     kept = _kept_result(run_dir, key)
     if kept is not None:
         print(f"   kept the result in {run_dir / 'result.json'}")
@@ -287,6 +321,10 @@ def _finished_run(
         f"{result['epe_ratio']:.2f}x zero flow, abs rel {result['abs_rel']:.3f}"
     )
     return result
+
+
+def _run_key(settings: DemoSettings) -> dict[str, Any]:
+    return _settings_key(settings, depth_stage="shared by the variants of a seed")
 
 
 def _kept_result(run_dir: Path, key: dict[str, Any]) -> dict | None:
@@ -420,11 +458,13 @@ def _report(
         for row in summary
         if row.get("epe_ratio") is not None
     )
+    runs = ", ".join(f"{row['model']} {row['runs']}" for row in summary)
     return (
         f"Synthetic data at {base.height}x{base.width}, steps per stage {budget}, "
         f"batch {base.batch_size}, seeds 0..{seeds - 1}, {minutes:.0f} min in all. "
         f"Values are mean ± standard deviation over the seeds.\n\n"
         f"{format_table(summary)}\n\n"
         f"EPE / zero-flow EPE: {ratios}.\n\n"
+        f"Runs per variant: {runs}.\n\n"
         f"{format_findings(findings)}\n"
     )
