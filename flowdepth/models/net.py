@@ -181,9 +181,21 @@ class FlowDepthNet(nn.Module):
                 continue
             check_network_frames(previous_image, image_t1)
             current = encode(image_t1)
-            pair = [torch.cat([a, b]) for a, b in zip(previous, current, strict=True)]
-            yield self._predict(previous_image, image_t1, fast, pair)
+            yield self._predict(
+                previous_image, image_t1, fast, self._pair_features(previous, current)
+            )
             previous_image, previous = image_t1, current
+
+    def _pair_features(
+        self, first: list[torch.Tensor], second: list[torch.Tensor]
+    ) -> list[torch.Tensor]:
+        """Both frames' encoder features per level as one (2B, ...) batch, as the joint decode
+        reads them; for the shared encoder the finest level (1/2) keeps frame t's rows only:
+        inference decodes frame t+1's depth no further than 1/4, so nothing reads the rest, and
+        not copying it saves the largest concatenation of a pair (42 MB at 320x1024)."""
+        pair = [torch.cat([a, b]) for a, b in zip(first[1:], second[1:], strict=True)]
+        finest = first[0] if self.config.shared_encoder else torch.cat([first[0], second[0]])
+        return [finest, *pair]
 
     def _predict(self, image_t, image_t1, fast: bool, features) -> FlowDepthOutput:
         if not self.config.shared_encoder:
@@ -278,7 +290,9 @@ class FlowDepthNet(nn.Module):
         decoder's feature of that level goes to every running flow branch (D2F), F2D refines it
         with the flow of the branch that feeds F2D, and the depth decoder climbs one level; the
         last depth level (1/2 -> 1) follows. ``features``: precomputed
-        ``self.encoder(torch.cat([image_t, image_t1]))``, (2B, C_l, H_l, W_l) per level."""
+        ``self.encoder(torch.cat([image_t, image_t1]))``, (2B, C_l, H_l, W_l) per level; without
+        ``with_disp_t1`` the finest level may hold frame t's B rows only (nothing reads the
+        others)."""
         batch = image_t.shape[0]
         pairing = FramePairing(batch, bidirectional=backward)
         if features is None:
