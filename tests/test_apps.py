@@ -366,8 +366,10 @@ def test_ablation_keeps_finished_runs_and_resumes_cut_off_ones(tmp_path, capsys)
     result_path = tmp_path / "run_I_seed0" / "result.json"
     assert result_path.is_file()
     capsys.readouterr()
+    (tmp_path / "depth_stage_seed0" / "depth_stage.pt").unlink()  # a seed whose runs are kept
     again = run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY, **ONE_JOB)
-    assert "kept the result" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "kept the result" in printed and "depth stage" not in printed  # needs no depth stage
     for key in ("abs_rel", "epe", "epe_noc", "zero_flow_epe"):
         assert again[0][key] == first[0][key], key
     result_path.unlink()  # as if evaluation had been cut off after training

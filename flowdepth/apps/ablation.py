@@ -191,7 +191,13 @@ def _train_all(
     data_dir: Path,
 ) -> list[dict]:
     """The result rows of every variant and seed (variant-major), each seed's runs
-    submitted as soon as its depth stage is there; ``ablation.json`` updated as runs end."""
+    submitted as soon as its depth stage is there (a seed whose runs have all finished needs
+    none); ``ablation.json`` updated as runs end."""
+
+    def finished(variant: str, seed: int) -> bool:
+        settings = dataclasses.replace(base, variant=variant, seed=seed)
+        return _kept_result(out / f"run_{variant}_seed{seed}", _run_key(settings)) is not None
+
     depth_stages = {
         executor.submit(
             _finished_depth_stage,
@@ -201,17 +207,23 @@ def _train_all(
             data_dir,
         ): seed
         for seed in range(seeds)
+        if not all(finished(variant, seed) for variant in variants)
     }
     runs: dict[concurrent.futures.Future, tuple[str, int]] = {}
-    for finished in concurrent.futures.as_completed(depth_stages):
-        seed = depth_stages[finished]
+
+    def submit_runs(seed: int, depth_stage: Path | None) -> None:
         for variant in variants:
             settings = dataclasses.replace(base, variant=variant, seed=seed)
             run_dir = out / f"run_{variant}_seed{seed}"
             future = executor.submit(
-                _finished_run, settings, run_dir, threads, data_dir, finished.result()
+                _finished_run, settings, run_dir, threads, data_dir, depth_stage
             )
             runs[future] = (variant, seed)
+
+    for seed in sorted(set(range(seeds)) - set(depth_stages.values())):
+        submit_runs(seed, None)  # every run kept
+    for stage in concurrent.futures.as_completed(depth_stages):
+        submit_runs(depth_stages[stage], stage.result())
     rows: dict[tuple[str, int], dict] = {}
     for finished in concurrent.futures.as_completed(runs):
         rows[runs[finished]] = finished.result()
@@ -302,7 +314,11 @@ def _finished_depth_stage(
 
 
 def _finished_run(
-    settings: DemoSettings, run_dir: Path, threads: int, data_dir: Path, depth_stage: Path
+    settings: DemoSettings,
+    run_dir: Path,
+    threads: int,
+    data_dir: Path,
+    depth_stage: Path | None,
 ) -> dict:
     """The result row of one run: kept from an earlier call with the same settings, or
     trained from ``depth_stage`` (resumed from its last checkpoint when one is there) and
@@ -312,6 +328,8 @@ def _finished_run(
     if kept is not None:
         print(f"   kept the result in {run_dir / 'result.json'}")
         return kept
+    if depth_stage is None:
+        raise ValueError(f"{run_dir} has no finished run, and no depth stage was given")
     _start_afresh_unless(run_dir, key)
     print(f"== variant {settings.variant} seed {settings.seed}: {DESCRIPTIONS[settings.variant]}")
     result = _train_and_evaluate(settings, data_dir, run_dir, threads, depth_stage)
