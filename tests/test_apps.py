@@ -20,6 +20,7 @@ from flowdepth.cli import build_parser, main
 from flowdepth.data.flow_io import read_flo, read_kitti_depth
 from flowdepth.data.png import read_png
 from flowdepth.evaluate import evaluate_kitti_flow_folder
+from flowdepth.evaluate.report import summarise_runs
 from flowdepth.evaluate.runner import evaluate_flow_split, find_dataset_roots
 from flowdepth.models import FlowDepthNet
 from flowdepth.train.trained_model import load_trained_model
@@ -356,6 +357,29 @@ def test_ablation_runs_side_by_side_give_the_results_of_one_after_the_other(tmp_
         for key in ("abs_rel", "epe", "epe_noc"):
             assert one[key] == other[key], (one["model"], key)
     assert (tmp_path / "workers" / "depth_stage_seed0" / "depth_stage.pt").is_file()
+
+
+def test_ablation_findings_use_the_per_seed_differences_when_seeds_pair_up():
+    """Seeds that share everything but the variant's change: a small, consistent per-seed
+    improvement is a reproduced finding although the seed-to-seed spread is larger."""
+    runs = [
+        {"model": model, "seed": seed, "epe_noc": base + shift}
+        for seed, base in enumerate((2.0, 3.0, 4.0))
+        for model, shift in (("II", 0.0), ("V", -0.1))
+    ]
+    summary = summarise_runs(runs)
+    unpaired = {f["finding"]: f for f in check_findings(summary)}
+    paired = {f["finding"]: f for f in check_findings(summary, runs)}
+    finding = "dual-head improves flow (without EMA)"
+    assert unpaired[finding]["verdict"] == "within the spread"  # -0.1 against a std of 1.0
+    assert paired[finding]["verdict"] == "reproduced"
+    assert paired[finding]["paired_change"] == pytest.approx(-0.1)
+    assert paired[finding]["seeds"] == 3
+    assert "-0.100 ± 0.000 (3)" in format_findings(list(paired.values()))
+    runs[1]["epe_noc"] = 3.5  # seed 0 of V now worse than seed 0 of II
+    assert {f["finding"]: f for f in check_findings(summary, runs)}[finding]["verdict"] == (
+        "within the spread"
+    )
 
 
 def test_ablation_keeps_finished_runs_and_resumes_cut_off_ones(tmp_path, capsys):

@@ -35,6 +35,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from ..evaluate import format_table, write_csv, write_json
@@ -167,7 +168,7 @@ def _write_report(
         {"steps": budget, "seeds": seeds, "minutes": minutes, "runs": runs, "summary": summary},
     )
     write_csv(out / "ablation.csv", runs)
-    findings = check_findings(summary)
+    findings = check_findings(summary, runs)
     (out / "ablation.md").write_text(_report(base, budget, seeds, minutes, summary, findings))
     print(format_table(summary))
     print(format_findings(findings))
@@ -405,17 +406,26 @@ def _train_and_evaluate(
     }
 
 
-def check_findings(summary: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+def check_findings(
+    summary: Sequence[Mapping[str, Any]], runs: Sequence[Mapping[str, Any]] = ()
+) -> list[dict[str, Any]]:
     """The paper's findings (``PAPER_FINDINGS``) checked against the seeds' spread.
 
-    A finding is ``"reproduced"`` when the metric moves the paper's way by more than the
-    larger of the two variants' standard deviations, ``"opposite"`` when it moves the other
-    way by more than that, else ``"within the spread"``. Findings whose variants are missing
-    are skipped.
+    Unpaired: a finding is ``"reproduced"`` when the metric's mean moves the paper's way by
+    more than the larger of the two variants' standard deviations, ``"opposite"`` when it
+    moves the other way by more than that, else ``"within the spread"``.
+
+    Paired, when ``runs`` (the per-seed rows) hold two or more seeds of both variants: the
+    runs of one seed share the depth stage, the data order and, where the architectures
+    agree, the initial weights, so the per-seed difference (after - before) isolates what the
+    variant changes. Its mean against its standard deviation then gives the verdict, by the
+    same rule; the unpaired numbers stay in the row. Findings whose variants are missing are
+    skipped.
 
     Returns:
         one dict per finding: ``finding``, ``from``, ``to``, ``metric``, ``before``,
-        ``after`` (means), ``change`` (after - before), ``spread``, ``verdict``.
+        ``after`` (means), ``change`` (after - before), ``spread``, ``paired_change`` and
+        ``paired_std`` (None when unpaired), ``seeds`` (paired seeds), ``verdict``.
     """
     by_model = {row["model"]: row for row in summary}
     checked = []
@@ -425,10 +435,15 @@ def check_findings(summary: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]
             continue
         change = after[metric] - before[metric]
         spread = max(before.get(f"{metric}_std", 0.0), after.get(f"{metric}_std", 0.0))
-        expected = change if finding in _EXPECTED_RISE else -change
-        if expected > spread:
+        differences = _paired_differences(runs, before_model, after_model, metric)
+        paired = len(differences) >= 2
+        paired_change = float(np.mean(differences)) if paired else None
+        paired_std = float(np.std(differences, ddof=1)) if paired else None
+        sign = 1 if finding in _EXPECTED_RISE else -1
+        moved, noise = (paired_change, paired_std) if paired else (change, spread)
+        if sign * moved > noise:
             verdict = "reproduced"
-        elif -expected > spread:
+        elif -sign * moved > noise:
             verdict = "opposite"
         else:
             verdict = "within the spread"
@@ -442,23 +457,44 @@ def check_findings(summary: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]
                 "after": after[metric],
                 "change": change,
                 "spread": spread,
+                "paired_change": paired_change,
+                "paired_std": paired_std,
+                "seeds": len(differences) if paired else 0,
                 "verdict": verdict,
             }
         )
     return checked
 
 
+def _paired_differences(
+    runs: Sequence[Mapping[str, Any]], before_model: str, after_model: str, metric: str
+) -> list[float]:
+    """``after - before`` of ``metric`` for each seed that both variants have, seed order."""
+    by_seed: dict[str, dict[Any, float]] = {before_model: {}, after_model: {}}
+    for row in runs:
+        if row.get("model") in by_seed and row.get(metric) is not None:
+            by_seed[row["model"]][row.get("seed")] = row[metric]
+    seeds = sorted(set(by_seed[before_model]) & set(by_seed[after_model]))
+    return [by_seed[after_model][seed] - by_seed[before_model][seed] for seed in seeds]
+
+
 def format_findings(findings: Sequence[Mapping[str, Any]]) -> str:
     """The checked findings as a markdown table."""
     lines = [
-        "| paper finding | variants | metric | before → after | change | largest std | verdict |",
-        "|---|---|---|---|---|---|---|",
+        "| paper finding | variants | metric | before → after | change | largest std "
+        "| paired change (seeds) | verdict |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for f in findings:
+        paired = (
+            "-"
+            if f.get("paired_change") is None
+            else f"{f['paired_change']:+.3f} ± {f['paired_std']:.3f} ({f['seeds']})"
+        )
         lines.append(
             f"| {f['finding']} | {f['from']} → {f['to']} | {f['metric']} | "
             f"{f['before']:.3f} → {f['after']:.3f} | {f['change']:+.3f} | {f['spread']:.3f} | "
-            f"{f['verdict']} |"
+            f"{paired} | {f['verdict']} |"
         )
     return "\n".join(lines)
 
