@@ -54,8 +54,9 @@ DESCRIPTIONS = {
 }
 QUICK_STEPS = (20, 20, 10)
 # 6 variants x 3 seeds: 3 depth stages of 150 steps, then 18 runs of 140 + 30 steps, 2 at a
-# time on 1 thread each (~7.3 s a flow step side by side at 64x192, batch 4, on a 2-core EPYC
-# VM): ~3.5 h there, ~1.5 h on a 2-core Sapphire Rapids VM (a step ~2.3x as fast).
+# time on 1 thread each (on a 2-core EPYC VM a depth stage takes 8 min and a run 17-20 min side
+# by side at 64x192, batch 4): ~3 h there, ~1.3 h on a 2-core Sapphire Rapids VM (a step ~2.3x
+# as fast).
 FULL_STEPS = (150, 140, 30)
 CHECKPOINT_EVERY = 50
 # The network each seed's shared depth stage is trained in.
