@@ -380,6 +380,13 @@ def test_ablation_findings_use_the_per_seed_differences_when_seeds_pair_up():
     assert {f["finding"]: f for f in check_findings(summary, runs)}[finding]["verdict"] == (
         "within the spread"
     )
+    tiny = [
+        {"model": model, "seed": seed, "epe_noc": base * factor}
+        for seed, base in enumerate((2.0, 3.0, 4.0))
+        for model, factor in (("II", 1.0), ("V", 0.999))
+    ]
+    verdicts = {f["finding"]: f["verdict"] for f in check_findings(summarise_runs(tiny), tiny)}
+    assert verdicts[finding] == "negligible"  # consistent over the seeds, but 0.1 %
 
 
 def test_ablation_keeps_finished_runs_and_resumes_cut_off_ones(tmp_path, capsys):

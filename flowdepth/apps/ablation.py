@@ -72,6 +72,9 @@ PAPER_FINDINGS: tuple[tuple[str, str, str, str], ...] = (
     ("dual-head improves flow (without EMA)", "II", "V", "epe_noc"),
     ("dual-head improves flow (with F2D + EMA)", "IV", "VI", "epe_noc"),
 )
+# A change below this fraction of the metric is "negligible", however consistent over the
+# seeds (paired seeds can agree to 1e-4 on a change nobody would call an effect).
+NEGLIGIBLE_CHANGE = 0.01
 # "D2F costs depth accuracy" predicts a rise, the other findings a fall.
 _EXPECTED_RISE = {"D2F costs a little depth accuracy"}
 
@@ -420,8 +423,9 @@ def check_findings(
     runs of one seed share the depth stage, the data order and, where the architectures
     agree, the initial weights, so the per-seed difference (after - before) isolates what the
     variant changes. Its mean against its standard deviation then gives the verdict, by the
-    same rule; the unpaired numbers stay in the row. Findings whose variants are missing are
-    skipped.
+    same rule; the unpaired numbers stay in the row. Either way a change smaller than
+    ``NEGLIGIBLE_CHANGE`` of the metric is ``"negligible"``. Findings whose variants are
+    missing are skipped.
 
     Returns:
         one dict per finding: ``finding``, ``from``, ``to``, ``metric``, ``before``,
@@ -442,7 +446,9 @@ def check_findings(
         paired_std = float(np.std(differences, ddof=1)) if paired else None
         sign = 1 if finding in _EXPECTED_RISE else -1
         moved, noise = (paired_change, paired_std) if paired else (change, spread)
-        if sign * moved > noise:
+        if abs(moved) < NEGLIGIBLE_CHANGE * abs(before[metric]):
+            verdict = "negligible"
+        elif sign * moved > noise:
             verdict = "reproduced"
         elif -sign * moved > noise:
             verdict = "opposite"
