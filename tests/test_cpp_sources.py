@@ -1,5 +1,6 @@
-"""The C++ sources stand on their own: the kernel file that correlation.cpp includes once per
-instruction set also compiles by itself (so editors and linters can parse it)."""
+"""The C++ sources stand on their own: the kernel files that correlation.cpp and
+backward_warp.cpp include once per instruction set also compile by themselves (so editors and
+linters can parse them)."""
 
 from __future__ import annotations
 
@@ -15,8 +16,9 @@ COMPILER = shutil.which("g++") or shutil.which("c++")
 
 
 @pytest.mark.skipif(COMPILER is None, reason="no C++ compiler on PATH")
-def test_correlation_kernels_compile_on_their_own():
-    kernels = ROOT / "csrc" / "cpu" / "correlation_kernels.inc"
+@pytest.mark.parametrize("name", ["correlation_kernels.inc", "backward_warp_kernels.inc"])
+def test_kernel_files_compile_on_their_own(name):
+    kernels = ROOT / "csrc" / "cpu" / name
     command = [COMPILER, "-std=c++17", "-fsyntax-only", "-x", "c++"]
     command += [f"-I{path}" for path in [ROOT / "csrc" / "cpu", *include_paths()]]
     done = subprocess.run([*command, str(kernels)], capture_output=True, text=True, timeout=300)

@@ -30,6 +30,7 @@
 
 #include "common.h"
 #include "isa.h"
+#include "warp_layout.h"
 
 namespace flowdepth_ops {
 namespace {
@@ -49,9 +50,7 @@ void check_warp_args(const at::Tensor& x, const at::Tensor& flow) {
   check_same_batch_and_space(flow, "flow", x, "x");
 }
 
-// Channels per backward task. Fixed, so the grad_flow sum order never depends on the threads.
-constexpr int64_t kChannelBlock = 8;
-
+#define FLOWDEPTH_OPS_WARP_KERNELS_INCLUDED 1
 namespace generic {
 #include "backward_warp_kernels.inc"
 }  // namespace generic
@@ -110,7 +109,7 @@ std::tuple<at::Tensor, at::Tensor> backward_warp_backward_cpu(const at::Tensor& 
   auto grad_flow = need_flow ? at::empty(fc.sizes(), fc.options()) : at::empty({0}, fc.options());
   if (!need_x && !need_flow) return {grad_x, grad_flow};
   if (fc.numel() == 0 || x.size(1) == 0) return {grad_x.zero_(), grad_flow.zero_()};
-  const int64_t blocks = (x.size(1) + kChannelBlock - 1) / kChannelBlock;
+  const int64_t blocks = (x.size(1) + kWarpChannelBlock - 1) / kWarpChannelBlock;
   auto partial = at::empty(
       {need_flow && blocks > 1 ? blocks : 0, fc.size(0), 2, fc.size(2), fc.size(3)}, fc.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "backward_warp_backward_cpu", [&] {

@@ -1,8 +1,26 @@
 // The backward-warp kernels, included by backward_warp.cpp once per instruction-set build
 // (namespaces generic, avx2, avx512; see isa.h). The entry points are warp_forward_kernel and
-// warp_backward, whose template arguments hold no comma, as FLOWDEPTH_OPS_KERNEL needs.
-// Everything this file uses is included by backward_warp.cpp before it, outside the
-// namespaces; kChannelBlock comes from there too.
+// warp_backward, whose template arguments hold no comma, as FLOWDEPTH_OPS_KERNEL needs. The
+// headers below are included by backward_warp.cpp before those namespaces (their include
+// guards make these repeats no-ops); they are here so that the file also compiles on its own
+// (editors, linters, tests/test_cpp_sources.py). So no #include here may name a header
+// backward_warp.cpp does not include first.
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <memory>
+#include <vector>
+
+#include "common.h"
+#include "warp_layout.h"
+
+#ifndef FLOWDEPTH_OPS_WARP_KERNELS_INCLUDED
+// Compiled on its own: the names the including namespace would see.
+using namespace flowdepth_ops;
+#endif
 
 // One sample point: the index of its top-left tap (y0, x0) in the H*W plane and the
 // fractional parts (fx, fy), from which the bilinear weights (1 - fx, fx) x (1 - fy, fy) and
@@ -110,7 +128,7 @@ void warp_forward_kernel(const scalar_t* x, const scalar_t* flow, scalar_t* out,
   });
 }
 
-// Gradients: the taps of the whole batch first, then one task per (b, block of kChannelBlock
+// Gradients: the taps of the whole batch first, then one task per (b, block of kWarpChannelBlock
 // channels) visiting every pixel in a fixed order: it alone scatters into its grad_x planes
 // (race-free, deterministic) and gathers its channels' part of grad_flow, which a last pass
 // sums over blocks in block order. kWantX / kWantFlow drop the half nobody asked for (an image
@@ -121,7 +139,7 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
                           scalar_t* grad_x, scalar_t* grad_flow, scalar_t* partial, int64_t B,
                           int64_t C, int64_t H, int64_t W, bool border) {
   const int64_t plane = H * W;
-  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  const int64_t blocks = (C + kWarpChannelBlock - 1) / kWarpChannelBlock;
   std::unique_ptr<Tap<scalar_t>[]> taps(new Tap<scalar_t>[B * plane]);
   at::parallel_for(0, B * H, row_grain(16 * W), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
@@ -138,8 +156,8 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
     std::vector<scalar_t> acc_u(W), acc_v(W);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / blocks, block = task % blocks;
-      const int64_t c_begin = block * kChannelBlock;
-      const int64_t c_end = std::min(C, c_begin + kChannelBlock);
+      const int64_t c_begin = block * kWarpChannelBlock;
+      const int64_t c_end = std::min(C, c_begin + kWarpChannelBlock);
       if constexpr (kWantX) {
         std::fill(grad_x + (b * C + c_begin) * plane, grad_x + (b * C + c_end) * plane,
                   scalar_t(0));
