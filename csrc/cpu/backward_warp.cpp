@@ -14,9 +14,8 @@
 // are summed over blocks in block order, so results never depend on the thread count.
 //
 // The kernels (backward_warp_kernels.inc) are built portable, for AVX2 and for AVX-512, and
-// the widest this CPU runs is chosen at run time (isa.h). The x86 builds may round differently
-// from the portable one (the compiler contracts a * b + c into FMAs there); each build is
-// deterministic for any thread count.
+// the widest this CPU runs is chosen at run time (isa.h). The x86 builds are compiled without
+// FMA contraction, so every build gives the same bits.
 #include <torch/library.h>
 
 #include <algorithm>
@@ -56,8 +55,11 @@ namespace generic {
 }  // namespace generic
 
 #ifdef FLOWDEPTH_OPS_HAVE_X86_VARIANTS
+// No FMA contraction: the wider builds then round exactly as the portable one, so a training
+// run does not depend on the CPU it runs on.
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
+#pragma GCC optimize("fp-contract=off")
 namespace avx2 {
 #include "backward_warp_kernels.inc"
 }  // namespace avx2
@@ -65,6 +67,7 @@ namespace avx2 {
 
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma")
+#pragma GCC optimize("fp-contract=off")
 namespace avx512 {
 #include "backward_warp_kernels.inc"
 }  // namespace avx512
