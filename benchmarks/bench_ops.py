@@ -23,20 +23,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from machine import cpu_model
+from machine import PWC_LEVELS, cpu_model
 
 import flowdepth_ops  # noqa: F401 - registers the C++ implementations
 from flowdepth_ops import _dispatch, reference
 
-# PWC-Net feature pyramid of a 1024x320 input: level -> (C, H, W); "large" is L2 of 2048x640.
-LEVELS = {
-    "L6": (196, 5, 16),
-    "L5": (128, 10, 32),
-    "L4": (96, 20, 64),
-    "L3": (64, 40, 128),
-    "L2": (32, 80, 256),
-    "large": (32, 160, 512),
-}
+# The PWC-Net levels of a 1024x320 input, and "large": L2 of 2048x640.
+LEVELS = {**PWC_LEVELS, "large": (32, 160, 512)}
 CASES = [(level, batch) for level in LEVELS if level != "large" for batch in (1, 4)]
 CASES.append(("large", 1))
 SMOKE_CASES = {("L6", 1), ("L5", 1)}

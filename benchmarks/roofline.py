@@ -30,19 +30,12 @@ import time
 from collections.abc import Callable
 
 import torch
-from machine import cpu_model
+from machine import PWC_LEVELS, cpu_model
 
 import flowdepth_ops  # noqa: F401 - registers the C++ implementations
 from flowdepth_ops import _dispatch
 
-# PWC-Net feature pyramid of a 1024x320 input: level -> (C, H, W).
-LEVELS = {
-    "L6": (196, 5, 16),
-    "L5": (128, 10, 32),
-    "L4": (96, 20, 64),
-    "L3": (64, 40, 128),
-    "L2": (32, 80, 256),
-}
+LEVELS = PWC_LEVELS
 MAX_DISPLACEMENT = 4
 D2 = (2 * MAX_DISPLACEMENT + 1) ** 2
 HEADS = 2

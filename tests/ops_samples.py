@@ -173,3 +173,19 @@ def widest_isa_of_this_cpu() -> str:
     if not {"avx2", "fma"} <= flags:
         return "generic"
     return "avx512" if {"avx512f", "avx512vl", "avx512bw", "avx512dq"} <= flags else "avx2"
+
+
+def expected_kernel_isa(requested: str) -> str:
+    """The kernel build that FLOWDEPTH_OPS_CPU_ISA=``requested`` runs on this CPU."""
+    widest = widest_isa_of_this_cpu()
+    return ISA_ORDER[min(ISA_ORDER.index(requested), ISA_ORDER.index(widest))]
+
+
+def ran_check_code(expected: str) -> str:
+    """Python source of ``ran()``, which asserts that the latest kernel call ran ``expected``
+    (for the subprocess tests of the kernel builds)."""
+    return (
+        "def ran():\n"
+        "    variant = torch.ops.flowdepth_ops._last_kernel_isa()\n"
+        f"    assert variant == {expected!r}, f'ran the {{variant}} kernels, expected {expected}'\n"
+    )

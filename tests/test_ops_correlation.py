@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import pytest
 import torch
 from ops_samples import (
     CPP_BUILT,
     ISA_ORDER,
     assert_matches_reference,
+    expected_kernel_isa,
     make,
+    ran_check_code,
     require_cpp,
     run_python,
     use_backend,
-    widest_isa_of_this_cpu,
 )
 
 import flowdepth_ops
@@ -149,17 +152,11 @@ def test_every_kernel_variant_matches_reference(isa):
     forward and backward the extension reports which build ran: the requested one (or the
     widest this CPU has), never another."""
     require_cpp()
-    widest = widest_isa_of_this_cpu()
-    expected = ISA_ORDER[min(ISA_ORDER.index(isa), ISA_ORDER.index(widest))]
+    expected = expected_kernel_isa(isa)
     done = run_python(
-        f"""
-        import torch, flowdepth_ops
-        from flowdepth_ops import reference
-
-        def ran():
-            variant = torch.ops.flowdepth_ops._last_kernel_isa()
-            assert variant == {expected!r}, f"ran the {{variant}} kernels, expected {expected}"
-
+        "        import torch, flowdepth_ops\n        from flowdepth_ops import reference\n"
+        + textwrap.indent(ran_check_code(expected), " " * 8)
+        + """
         assert torch.ops.flowdepth_ops._last_kernel_isa() == "none"
         torch.manual_seed(0)
         cases = [((2, 6, 7, 21), 3, 1), ((1, 9, 5, 37), 5, 1), ((1, 4, 9, 23), 2, 3)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -11,11 +12,12 @@ from ops_samples import (
     CPP_BUILT,
     ISA_ORDER,
     assert_matches_reference,
+    expected_kernel_isa,
     make,
+    ran_check_code,
     require_cpp,
     run_python,
     use_backend,
-    widest_isa_of_this_cpu,
 )
 
 import flowdepth_ops
@@ -245,17 +247,11 @@ def test_every_warp_kernel_build_matches_reference(isa):
     half of the backward; the extension reports the build that ran (the requested one, or the
     widest this CPU has)."""
     require_cpp()
-    widest = widest_isa_of_this_cpu()
-    expected = ISA_ORDER[min(ISA_ORDER.index(isa), ISA_ORDER.index(widest))]
+    expected = expected_kernel_isa(isa)
     done = run_python(
-        f"""
-        import torch, flowdepth_ops
-        from flowdepth_ops import reference
-
-        def ran():
-            variant = torch.ops.flowdepth_ops._last_kernel_isa()
-            assert variant == {expected!r}, f"ran the {{variant}} kernels, expected {expected}"
-
+        "        import torch, flowdepth_ops\n        from flowdepth_ops import reference\n"
+        + textwrap.indent(ran_check_code(expected), " " * 8)
+        + """
         torch.manual_seed(0)
         for dtype, tol in [(torch.float32, 1e-5), (torch.float64, 1e-12)]:
             for shape in [(2, 5, 7, 21), (1, 11, 9, 37)]:
