@@ -5,6 +5,8 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.flowdepth-installed
 EXTRAS ?= test,triton,tensorboard,viz
+# the test suite's worker processes: one per core of a 2-core CI machine
+TEST_WORKERS ?= 2
 
 .PHONY: install demo test test-fast bench asan-test package-check lint clean
 
@@ -25,8 +27,12 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	# FLOWDEPTH_REQUIRE_CPP=1: a C++ extension that did not build fails the run instead of
-	# skipping every C++ test.
-	FLOWDEPTH_REQUIRE_CPP=1 $(BIN)/python -m pytest tests benchmarks -q --benchmark-disable
+	# skipping every C++ test. TEST_WORKERS processes (pytest-xdist) share the test files, a file
+	# stays in one worker (its module fixtures are built once); each starts with one torch thread
+	# (OMP_NUM_THREADS; tests that need more threads set them), and idle OpenMP threads sleep
+	# (OMP_WAIT_POLICY) instead of spinning against the other worker's cores.
+	FLOWDEPTH_REQUIRE_CPP=1 OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest \
+		tests benchmarks -q --benchmark-disable -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest tests -q -m "not slow"

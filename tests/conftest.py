@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,16 @@ from ops_samples import BACKENDS_ON_CPU, require_cpp
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Files with more ``slow`` tests first, the order otherwise kept. ``make test`` hands whole
+    files to its pytest-xdist workers in this order, so the longest file (the learning tests,
+    about 13 of the suite's 33 CPU minutes) starts at once instead of after the rest."""
+    slow = collections.Counter(
+        item.nodeid.split("::")[0] for item in items if item.get_closest_marker("slow")
+    )
+    items.sort(key=lambda item: -slow[item.nodeid.split("::")[0]])
 
 
 @pytest.fixture(scope="session")
