@@ -210,3 +210,22 @@ def test_predict_under_bfloat16_autocast_stays_close_to_float32(variant):
         for disp, disp_expected in zip(pair_got.disp_t, pair_expected.disp_t, strict=True):
             assert disp.shape == disp_expected.shape
             assert relative_error(disp, disp_expected) < 0.04
+
+
+@pytest.mark.parametrize("variant", ["I", "VI"])
+def test_fast_path_under_bfloat16_is_as_close_to_float32_as_the_plain_path(variant):
+    """The stacked estimator sums one convolution per input block; rounding each partial sum to
+    bfloat16 and adding them in bfloat16 cost the flow a relative error of 4.4 % where the plain
+    path (one convolution over the concatenation, accumulated in float32) gives 0.7 %. The fast
+    path must stay within 2x the plain path's error at every level."""
+    model = build(variant)
+    _, image_t, image_t1 = frames(3)
+    with torch.inference_mode():
+        expected = model.predict(image_t, image_t1, fast=False)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            fast = model.predict(image_t, image_t1, fast=True)
+            plain = model.predict(image_t, image_t1, fast=False)
+    for level, want in enumerate(expected.flow):
+        fast_error = relative_error(fast.flow[level], want)
+        plain_error = relative_error(plain.flow[level], want)
+        assert fast_error <= 2 * plain_error + 1e-3, (level, fast_error, plain_error)

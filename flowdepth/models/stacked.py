@@ -8,7 +8,8 @@ first context conv into 6 wider convolutions (one per block: x0, y_0 .. y_4), ea
 and split. Why it pays on CPU: convolutions with 2 output channels run at a few GFLOP/s in
 oneDNN (an 80x256 one costs as much as a 64-channel conv), the growing concatenations are never
 materialised, and wide convolutions run closest to peak. Multiply-adds are unchanged; only the
-summation order differs (float32 round-off).
+summation order differs (float32 round-off; under bfloat16 autocast each piece is rounded to
+bfloat16 once and the pieces are summed in float32).
 
 The ``ConvTranspose2d(k=4, s=2, p=1)`` feature upsampling is rewritten as a 3x3 convolution with
 4 sub-pixel phases per output channel followed by ``pixel_shuffle(2)`` (:func:`deconv_as_conv`).
@@ -178,14 +179,17 @@ def stacked_dense_forward(
     finals: list[torch.Tensor | None] = [None] * stacked.final_consumers
     pending: list[torch.Tensor | None] = [None] * layers
     source = x0
+    # The partial sums are added in float32 (a no-op for float32 pieces): under bfloat16
+    # autocast, bfloat16 sums made the flow predictor's output, a small difference of six
+    # large pieces, 6x less accurate than the plain path's single convolution.
     for block, source_index in enumerate(range(-1, layers)):
         out = F.conv2d(source, stacked.weights[block], stacked.biases[block], padding=1)
         pieces = torch.split(out, stacked.sizes[block], dim=1)
         for offset, k in enumerate(range(source_index + 1, layers)):
             piece = pieces[offset]
-            pending[k] = piece if pending[k] is None else pending[k].add_(piece)
+            pending[k] = piece.float() if pending[k] is None else pending[k].add_(piece)
         for i, piece in enumerate(pieces[layers - source_index - 1 :]):
-            finals[i] = piece if finals[i] is None else finals[i].add_(piece)
+            finals[i] = piece.float() if finals[i] is None else finals[i].add_(piece)
         if source_index + 1 < layers:
             k = source_index + 1
             source = F.leaky_relu(pending[k], LEAKY_SLOPE)
