@@ -226,9 +226,12 @@ def test_a_short_staged_run_learns_flow_and_depth(learning_data, tmp_path):
     it generalises): flow EPE falls clearly below zero flow, the flow has a plausible size and
     comes from matching the two frames (for the pair (t, t) the network predicts far less flow
     than for (t, t+1); a recipe that learns a prior from frame t alone scores ~1 there), depth
-    beats the untrained net. The warm-up is shortened to fit the short stages; 160 flow steps
-    because the matching starts after the warm-up (at 100: EPE 0.85x zero flow, flow 0.44x the
-    ground truth's length; at 160: 0.61x, 0.64x, identical-pair ratio 0.28)."""
+    beats the untrained net. The warm-up is shortened to fit the short stages; 300 flow steps
+    because the matching starts after the warm-up and 160 left no margin: on a 2-core AVX2
+    EPYC VM 160 steps gave EPE 0.61x zero flow, flow 0.64x the ground truth's length,
+    identical-pair ratio 0.28, but on an AVX-512 EPYC VM (other oneDNN kernels, so another
+    trajectory) 0.80x, 0.48x (failing the length band) and 0.42; 300 steps there: 0.46x,
+    0.70x, 0.19, abs rel 0.60 -> 0.38."""
     config = load_config(
         None,
         [
@@ -244,8 +247,8 @@ def test_a_short_staged_run_learns_flow_and_depth(learning_data, tmp_path):
             "progress=false",
             "threads=2",
             "stages.0.max_steps=40",
-            "stages.1.max_steps=160",
-            "stages.1.epochs=40",
+            "stages.1.max_steps=300",
+            "stages.1.epochs=60",
             "stages.2.max_steps=5",
         ],
     )
