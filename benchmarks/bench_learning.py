@@ -48,3 +48,40 @@ def test_learning_curve_script_writes_its_curve(tmp_path):
     assert set(report["seconds_per_step"]) == {"depth", "flow", "f2d"}
     pytest.importorskip("matplotlib", reason="the curve PNG needs matplotlib (the viz extra)")
     assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_precision_curves_reads_the_trainer_log_and_compares_the_seed_spread(tmp_path):
+    """The precision benchmark's bookkeeping, on a hand-written trainer log and run rows (its
+    training runs take minutes each, so they are not run here)."""
+    import precision_curves
+
+    log = tmp_path / "metrics.jsonl"
+    rows = [
+        {"stage": "depth", "steps_per_second": 1.0, "depth": 0.9},
+        {"stage": "depth", "steps_per_second": 0.5, "depth": 0.2},
+        {"stage": "depth", "steps_per_second": 0.5, "depth": 0.4},
+        {"stage": "flow", "steps_per_second": 0.25, "depth": 0.1, "flow": 0.7},
+        {"stage": "flow", "steps_per_second": 0.25, "depth": 0.1, "flow": 0.5},
+    ]
+    log.write_text("".join(json.dumps(row) + "\n" for row in rows))
+    assert precision_curves.final_losses(log, tail=2) == pytest.approx(
+        {"depth_loss": 0.3, "flow_loss": 0.6}
+    )
+    assert precision_curves.seconds_per_step(log) == pytest.approx({"depth": 2.0, "flow": 4.0})
+
+    def run(precision, seed, epe, seconds):
+        metrics = dict.fromkeys(precision_curves.METRICS, 1.0) | {"epe": epe}
+        return {"precision": precision, "seed": seed, "seconds_per_step": seconds, **metrics}
+
+    runs = [
+        run("float32", 0, 3.0, {"flow": 2.0}),
+        run("bfloat16", 0, 3.1, {"flow": 1.0}),
+        run("float32", 1, 3.4, {"flow": 2.2}),
+        run("bfloat16", 1, 3.3, {"flow": 1.0}),
+    ]
+    summary = precision_curves.summarise(runs)
+    assert summary["metrics"]["epe"]["within_spread"]  # 3.2 against 3.2 +- 0.28
+    assert summary["speed"]["flow"]["speedup_min"] == pytest.approx(2.0)
+    assert summary["speed"]["flow"]["speedup_max"] == pytest.approx(2.2)
+    runs[1]["epe"] = runs[3]["epe"] = 4.5  # far outside float32's spread
+    assert not precision_curves.summarise(runs)["metrics"]["epe"]["within_spread"]

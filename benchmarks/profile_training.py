@@ -52,7 +52,12 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--precision", default="float32", choices=("float32", "bfloat16"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3, help="profiled steps per stage")
-    parser.add_argument("--data", type=Path, default=None, help="demo data folder to reuse")
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="demo data folder to reuse (rendered there when missing or empty)",
+    )
     return parser.parse_args()
 
 
@@ -78,7 +83,9 @@ def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
     work = Path(tempfile.mkdtemp(prefix="profile_training_"))
-    data = args.data or prepare_data(work / "data", DEMO_DATA)
+    data = args.data or work / "data"
+    if not data.is_dir() or not any(data.iterdir()):
+        prepare_data(data, DEMO_DATA)
     raw = data / "raw" if (data / "raw").is_dir() else data
     overrides = [
         f"variant={args.variant}",

@@ -224,13 +224,19 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="demo_output")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps per stage")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16", "auto"),
+        default=None,
+        help="training precision (default float32); auto: bfloat16 on CPUs with AMX/AVX-512 BF16",
+    )
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args: argparse.Namespace) -> None:
     from .apps.demo import run_demo
 
-    run_demo(args.out, steps=args.steps, threads=args.threads)
+    run_demo(args.out, steps=args.steps, threads=args.threads, precision=args.precision)
 
 
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:

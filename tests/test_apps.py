@@ -429,3 +429,15 @@ def test_ablation_report_only_writes_the_table_of_the_finished_runs(tmp_path, ca
     assert "Runs per variant: I 1." in (tmp_path / "ablation.md").read_text()
     with pytest.raises(ValueError, match="no finished run"):
         run_ablation(tmp_path, variants=["I"], seeds=1, steps=2, sizes=TINY, report_only=True)
+
+
+def test_demo_precision_reaches_the_trainer_config(tmp_path):
+    from flowdepth.apps.demo import train_config
+
+    assert build_parser().parse_args(["demo"]).precision is None  # DemoSettings: float32
+    assert build_parser().parse_args(["demo", "--precision", "auto"]).precision == "auto"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["demo", "--precision", "float16"])
+    assert train_config(TINY, tmp_path, tmp_path / "run", None).precision == "float32"
+    settings = dataclasses.replace(TINY, precision="bfloat16")
+    assert train_config(settings, tmp_path, tmp_path / "run", None).precision == "bfloat16"

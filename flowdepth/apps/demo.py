@@ -1,7 +1,7 @@
 """``flowdepth demo``: synthetic data -> 3-stage training of variant VI -> evaluation -> PNGs.
 
 Everything runs on the built-in synthetic scenes, so the command needs no download. The
-defaults are sized for a 2-core CPU (10-30 minutes, depending on the CPU: README.md has
+defaults are sized for a 2-core CPU (9-21 minutes, depending on the CPU: README.md has
 measured times); ``steps`` scales the training.
 """
 
@@ -26,7 +26,7 @@ from ..viz import prediction_panel, save_png
 
 @dataclass(frozen=True)
 class DemoSettings:
-    """Sizes of the demo run (the defaults take 10-30 minutes on 2 CPU cores).
+    """Sizes of the demo run (the defaults take 9-21 minutes on 2 CPU cores).
 
     12 rendered sequences, the last 2 held out for testing: with the earlier 3 training
     sequences the network fitted its few scenes and predicted nearly zero flow on the test
@@ -50,6 +50,9 @@ class DemoSettings:
     variant: str = "VI"
     seed: int = 0
     panels: int = 3
+    # "float32", "bfloat16" or "auto" (flowdepth.train.precision): bfloat16 autocast for the
+    # networks, float32 weights, losses, warps and cost volumes.
+    precision: str = "float32"
 
 
 def train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads: int | None):
@@ -76,6 +79,7 @@ def train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads:
         optimizer=OptimizerConfig(warmup_steps=settings.warmup_steps),
         batch_size=settings.batch_size,
         seed=settings.seed,
+        precision=settings.precision,
         threads=threads,
         output_dir=str(run_dir),
         log_every=10,
@@ -170,6 +174,7 @@ def run_demo(
     *,
     steps: int | None = None,
     threads: int | None = None,
+    precision: str | None = None,
     settings: DemoSettings | None = None,
 ) -> dict:
     """Run the whole pipeline into ``out_dir``; returns the before/after metric rows."""
@@ -178,6 +183,8 @@ def run_demo(
     settings = settings or DemoSettings()
     if steps is not None:
         settings = dataclasses.replace(settings, steps=(steps, steps, max(1, steps // 3)))
+    if precision is not None:
+        settings = dataclasses.replace(settings, precision=precision)
     if threads is not None:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
