@@ -229,3 +229,16 @@ def test_fast_path_under_bfloat16_is_as_close_to_float32_as_the_plain_path(varia
         fast_error = relative_error(fast.flow[level], want)
         plain_error = relative_error(plain.flow[level], want)
         assert fast_error <= 2 * plain_error + 1e-3, (level, fast_error, plain_error)
+
+
+def test_fast_path_of_a_model_cast_to_bfloat16_stays_in_bfloat16():
+    """Without autocast a bfloat16 model computes in bfloat16 end to end (the float32 sums of
+    the autocast path would hand its bfloat16 convolutions float32 inputs)."""
+    model = build("VI").to(torch.bfloat16)
+    image_t, image_t1 = (frame.to(torch.bfloat16) for frame in frames(2))
+    with torch.inference_mode():
+        fast = model.predict(image_t, image_t1, fast=True)
+        plain = model.predict(image_t, image_t1, fast=False)
+    for got, want in zip(fast.flow, plain.flow, strict=True):
+        assert got.dtype == torch.bfloat16 and torch.isfinite(got).all()
+        assert relative_error(got, want.float()) < 0.1

@@ -179,17 +179,18 @@ def stacked_dense_forward(
     finals: list[torch.Tensor | None] = [None] * stacked.final_consumers
     pending: list[torch.Tensor | None] = [None] * layers
     source = x0
-    # The partial sums are added in float32 (a no-op for float32 pieces): under bfloat16
-    # autocast, bfloat16 sums made the flow predictor's output, a small difference of six
-    # large pieces, 6x less accurate than the plain path's single convolution.
+    # Under autocast the partial sums are added in float32: bfloat16 sums made the flow
+    # predictor's output, a small difference of six large pieces, 6x less accurate than the
+    # plain path's single convolution. A model cast to bfloat16 (no autocast) keeps its dtype.
+    sum_dtype = torch.float32 if autocast_enabled_for(x0) else x0.dtype
     for block, source_index in enumerate(range(-1, layers)):
         out = F.conv2d(source, stacked.weights[block], stacked.biases[block], padding=1)
         pieces = torch.split(out, stacked.sizes[block], dim=1)
         for offset, k in enumerate(range(source_index + 1, layers)):
             piece = pieces[offset]
-            pending[k] = piece.float() if pending[k] is None else pending[k].add_(piece)
+            pending[k] = piece.to(sum_dtype) if pending[k] is None else pending[k].add_(piece)
         for i, piece in enumerate(pieces[layers - source_index - 1 :]):
-            finals[i] = piece.float() if finals[i] is None else finals[i].add_(piece)
+            finals[i] = piece.to(sum_dtype) if finals[i] is None else finals[i].add_(piece)
         if source_index + 1 < layers:
             k = source_index + 1
             source = F.leaky_relu(pending[k], LEAKY_SLOPE)
