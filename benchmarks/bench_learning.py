@@ -64,10 +64,11 @@ def test_precision_curves_reads_the_trainer_log_and_compares_the_seed_spread(tmp
         {"stage": "flow", "steps_per_second": 0.25, "depth": 0.1, "flow": 0.5},
     ]
     log.write_text("".join(json.dumps(row) + "\n" for row in rows))
-    assert precision_curves.final_losses(log, tail=2) == pytest.approx(
+    logged = precision_curves.read_log(log)
+    assert precision_curves.final_losses(logged, tail=2) == pytest.approx(
         {"depth_loss": 0.3, "flow_loss": 0.6}
     )
-    assert precision_curves.seconds_per_step(log) == pytest.approx({"depth": 2.0, "flow": 4.0})
+    assert precision_curves.seconds_per_step(logged) == pytest.approx({"depth": 2.0, "flow": 4.0})
 
     def run(precision, seed, epe, seconds):
         metrics = dict.fromkeys(precision_curves.METRICS, 1.0) | {"epe": epe}

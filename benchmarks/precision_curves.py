@@ -54,10 +54,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def final_losses(metrics_file: Path, tail: int) -> dict[str, float]:
+def read_log(metrics_file: Path) -> list[dict]:
+    """The rows of a trainer's ``metrics.jsonl``."""
+    return [json.loads(line) for line in metrics_file.read_text().splitlines()]
+
+
+def final_losses(rows: list[dict], tail: int) -> dict[str, float]:
     """Mean of the last ``tail`` logged depth losses of the depth stage and flow losses of the
-    flow stage, from the trainer's ``metrics.jsonl``."""
-    rows = [json.loads(line) for line in metrics_file.read_text().splitlines()]
+    flow stage."""
 
     def last(stage: str, key: str) -> float:
         values = [row[key] for row in rows if row.get("stage") == stage and key in row]
@@ -66,9 +70,8 @@ def final_losses(metrics_file: Path, tail: int) -> dict[str, float]:
     return {"depth_loss": last("depth", "depth"), "flow_loss": last("flow", "flow")}
 
 
-def seconds_per_step(metrics_file: Path) -> dict[str, float]:
+def seconds_per_step(rows: list[dict]) -> dict[str, float]:
     """Median of the trainer's logged seconds per step, per stage (first log row skipped)."""
-    rows = [json.loads(line) for line in metrics_file.read_text().splitlines()]
     out = {}
     for stage in STAGES:
         rates = [row["steps_per_second"] for row in rows if row.get("stage") == stage]
@@ -114,13 +117,13 @@ def train_and_evaluate(
     trainer.fit()
     minutes = (time.perf_counter() - started) / 60
     after = evaluate_model(trainer.model, data_dir, DEMO_DATA.height, DEMO_DATA.width, fps_iters=0)
-    metrics_file = run_dir / "metrics.jsonl"
+    log = read_log(run_dir / "metrics.jsonl")
     return {
         "precision": precision,
         "seed": seed,
         "train_minutes": minutes,
-        "seconds_per_step": seconds_per_step(metrics_file),
-        **final_losses(metrics_file, tail),
+        "seconds_per_step": seconds_per_step(log),
+        **final_losses(log, tail),
         **{key: after[key] for key in ("abs_rel", "epe", "epe_noc", "zero_flow_epe")},
     }
 
