@@ -7,6 +7,7 @@ that it writes its curve with one row per evaluation and the PNG.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -86,3 +87,45 @@ def test_precision_curves_reads_the_trainer_log_and_compares_the_seed_spread(tmp
     assert summary["speed"]["flow"]["speedup_max"] == pytest.approx(2.2)
     runs[1]["epe"] = runs[3]["epe"] = 4.5  # far outside float32's spread
     assert not precision_curves.summarise(runs)["metrics"]["epe"]["within_spread"]
+
+
+def test_precision_curves_trains_the_demo_recipe_at_its_steps_seed_and_precision(
+    tmp_path, monkeypatch
+):
+    """A run of the precision benchmark is the demo's run (flowdepth.train.demo_recipe) with
+    the benchmark's steps, seed and precision; the trainer and evaluation are stubbed."""
+    import precision_curves
+
+    from flowdepth.evaluate.runner import DEPTH_SPLIT
+    from flowdepth.train.demo_recipe import DemoSettings, train_config
+
+    configs = []
+
+    class RecordingTrainer:
+        def __init__(self, config):
+            configs.append(config)
+            self.model = None
+
+        def fit(self):
+            log = {"stage": "flow", "steps_per_second": 1.0, "depth": 0.5, "flow": 0.5}
+            (tmp_path / "run" / "metrics.jsonl").write_text(
+                json.dumps({**log, "stage": "depth"}) + "\n" + json.dumps(log) + "\n"
+            )
+
+    def evaluate_model(model, data_dir, height, width, fps_iters):
+        assert (height, width) == (DemoSettings().height, DemoSettings().width)
+        return dict.fromkeys(("abs_rel", "epe", "epe_noc", "zero_flow_epe"), 1.0)
+
+    monkeypatch.setattr(precision_curves, "Trainer", RecordingTrainer)
+    monkeypatch.setattr(precision_curves, "evaluate_model", evaluate_model)
+    split = tmp_path / "raw" / DEPTH_SPLIT
+    split.parent.mkdir(parents=True)
+    split.touch()
+    (tmp_path / "run").mkdir()
+    run = precision_curves.train_and_evaluate(
+        (3, 4, 5), tmp_path, tmp_path / "run", "bfloat16", seed=7, tail=1
+    )
+    assert run["precision"] == "bfloat16" and run["seed"] == 7 and run["flow_loss"] == 0.5
+    demo = DemoSettings(steps=(3, 4, 5), seed=7, precision="bfloat16")
+    expected = train_config(demo, tmp_path / "raw", tmp_path / "run", threads=None)
+    assert configs == [dataclasses.replace(expected, progress=False)]

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from flowdepth.data.synthetic import SyntheticConfig, generate_dataset
+from flowdepth.data.synthetic import SyntheticConfig, generate_dataset, holds_dataset
 from flowdepth.evaluate.runner import evaluate_model
 from flowdepth.train.config import load_config
 from flowdepth.train.trainer import Trainer
@@ -46,8 +46,7 @@ CURVE_KEYS = (
 
 def prepare_data(data_dir: Path, synthetic: SyntheticConfig) -> Path:
     """Render ``synthetic`` into ``data_dir`` unless the same config is already there."""
-    marker = data_dir / "synthetic_config.json"
-    if not (marker.is_file() and json.loads(marker.read_text()) == synthetic.to_dict()):
+    if not holds_dataset(data_dir, synthetic):
         generate_dataset(data_dir, synthetic)
     return data_dir
 

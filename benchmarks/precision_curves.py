@@ -20,6 +20,7 @@ or AVX-512 BF16 bfloat16 convolutions are emulated and the bfloat16 runs take ma
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -28,20 +29,15 @@ from pathlib import Path
 import torch
 from learning_curve import prepare_data
 from machine import cpu_model
-from profile_training import DEMO_DATA
 
 from flowdepth.evaluate.runner import evaluate_model, find_dataset_roots
-from flowdepth.train.config import load_config
+from flowdepth.train.demo_recipe import DemoSettings, synthetic_config, train_config
 from flowdepth.train.precision import cpu_has_fast_bfloat16
 from flowdepth.train.trainer import Trainer
 
 PRECISIONS = ("float32", "bfloat16")
 METRICS = ("depth_loss", "flow_loss", "abs_rel", "epe", "epe_noc")
 STAGES = ("depth", "flow", "f2d")
-# The demo's recipe (flowdepth.apps.demo.DemoSettings): its stage rates, warm-up and batch.
-DEMO_RATES = (1e-4, 1e-4, 1e-5)
-DEMO_WARMUP_STEPS = 50
-DEMO_BATCH = 4
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -85,38 +81,16 @@ def train_and_evaluate(
     steps: tuple[int, ...], data_dir: Path, run_dir: Path, precision: str, seed: int, tail: int
 ) -> dict:
     """One demo-sized run: its step times, final losses and held-out metrics."""
-    stage_overrides = [
-        override
-        for i, (count, lr) in enumerate(zip(steps, DEMO_RATES, strict=True))
-        for override in (
-            f"stages.{i}.max_steps={count}",
-            f"stages.{i}.lr={lr}",
-            f"stages.{i}.epochs=10000",
-        )
-    ]
-    config = load_config(
-        None,
-        [
-            "variant=VI",
-            f"data.root={json.dumps(str(find_dataset_roots(data_dir).raw))}",
-            f"data.height={DEMO_DATA.height}",
-            f"data.width={DEMO_DATA.width}",
-            "data.generate_if_missing=false",
-            f"batch_size={DEMO_BATCH}",
-            f"optimizer.warmup_steps={DEMO_WARMUP_STEPS}",
-            f"seed={seed}",
-            f"precision={precision}",
-            f"output_dir={json.dumps(str(run_dir))}",
-            "log_every=10",
-            "progress=false",
-            *stage_overrides,
-        ],
+    settings = dataclasses.replace(
+        DemoSettings(), variant="VI", steps=steps, seed=seed, precision=precision
     )
+    config = train_config(settings, find_dataset_roots(data_dir).raw, run_dir, threads=None)
+    config = dataclasses.replace(config, progress=False)
     started = time.perf_counter()
     trainer = Trainer(config)
     trainer.fit()
     minutes = (time.perf_counter() - started) / 60
-    after = evaluate_model(trainer.model, data_dir, DEMO_DATA.height, DEMO_DATA.width, fps_iters=0)
+    after = evaluate_model(trainer.model, data_dir, settings.height, settings.width, fps_iters=0)
     log = read_log(run_dir / "metrics.jsonl")
     return {
         "precision": precision,
@@ -199,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{cpu_model()}, {args.threads} threads, torch {torch.__version__}, "
         f"fast bfloat16 on this CPU: {cpu_has_fast_bfloat16()}"
     )
-    data_dir = prepare_data(args.out / "data", DEMO_DATA)
+    data_dir = prepare_data(args.out / "data", synthetic_config(DemoSettings()))
     runs = []
     for seed in range(args.seeds):
         for precision in PRECISIONS:

@@ -26,14 +26,12 @@ from learning_curve import prepare_data
 from machine import cpu_model
 from torch.profiler import ProfilerActivity, profile
 
-from flowdepth.data.synthetic import SyntheticConfig
 from flowdepth.train.config import load_config
+from flowdepth.train.demo_recipe import DemoSettings, synthetic_config
 from flowdepth.train.trainer import Trainer
 
-# The demo's data and size (flowdepth.apps.demo.DemoSettings).
-DEMO_DATA = SyntheticConfig(
-    height=64, width=192, num_sequences=12, num_test_sequences=2, frames_per_sequence=24
-)
+# The demo's data and size.
+DEMO_DATA = synthetic_config(DemoSettings())
 
 FAMILIES = [
     ("conv backward", ("convolution_backward",)),

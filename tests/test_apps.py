@@ -441,21 +441,3 @@ def test_demo_precision_reaches_the_trainer_config(tmp_path):
     assert train_config(TINY, tmp_path, tmp_path / "run", None).precision == "float32"
     settings = dataclasses.replace(TINY, precision="bfloat16")
     assert train_config(settings, tmp_path, tmp_path / "run", None).precision == "bfloat16"
-
-
-def test_the_benchmarks_copies_of_the_demo_recipe_match_the_demo(monkeypatch):
-    """profile_training.py and precision_curves.py may not import the apps, so they restate
-    the demo's data, rates, warm-up and batch; this keeps the copies equal to DemoSettings."""
-    monkeypatch.syspath_prepend(str(REPO_ROOT / "benchmarks"))
-    import precision_curves
-    from profile_training import DEMO_DATA
-
-    demo = DemoSettings()
-    assert (DEMO_DATA.height, DEMO_DATA.width) == (demo.height, demo.width)
-    assert DEMO_DATA.num_sequences == demo.sequences
-    assert DEMO_DATA.num_test_sequences == demo.test_sequences
-    assert DEMO_DATA.frames_per_sequence == demo.frames_per_sequence
-    assert DEMO_DATA.seed == demo.seed
-    assert precision_curves.DEMO_RATES == demo.learning_rates
-    assert precision_curves.DEMO_WARMUP_STEPS == demo.warmup_steps
-    assert precision_curves.DEMO_BATCH == demo.batch_size

@@ -192,3 +192,22 @@ def test_generate_command_takes_every_config_field(tmp_path, capsys):
     config = (tmp_path / "synthetic_config.json").read_text()
     assert '"seed": 5' in config and '"height": 16' in config and '"sky_depth": 150.0' in config
     assert (tmp_path / "flow/training/image_2/000001_11.png").is_file()
+
+
+def test_an_interrupted_rendering_is_not_taken_for_a_finished_dataset(tmp_path, monkeypatch):
+    """The config file marks a finished dataset; a rendering stopped half-way (Ctrl-C during
+    ``flowdepth demo``) must leave no config file, so the next run renders again."""
+    from flowdepth.data.synthetic import holds_dataset, write
+
+    config = SyntheticConfig(height=16, width=48, num_sequences=2, frames_per_sequence=3)
+    generate_dataset(tmp_path, config)
+    assert holds_dataset(tmp_path, config)
+    assert not holds_dataset(tmp_path, dataclasses.replace(config, seed=1))
+
+    def stopped(job):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(write, "_write_sequence", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(tmp_path, config)
+    assert not holds_dataset(tmp_path, config)

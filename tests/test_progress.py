@@ -62,7 +62,7 @@ def test_quiet_command_runs_without_a_bar(tmp_path, stderr, capsys):
 
 
 def test_quiet_reaches_the_training_runs_of_demo_and_ablation(tmp_path, stderr):
-    from flowdepth.apps.demo import DemoSettings, train_config
+    from flowdepth.train.demo_recipe import DemoSettings, train_config
 
     assert train_config(DemoSettings(), tmp_path, tmp_path / "run", None).progress
     progress.set_progress(False)

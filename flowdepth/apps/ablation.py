@@ -42,7 +42,8 @@ from ..evaluate import format_table, write_csv, write_json
 from ..evaluate.report import summarise_runs
 from ..evaluate.runner import evaluate_model
 from ..progress import set_progress
-from .demo import DemoSettings, prepare_synthetic_data, train_config
+from ..train.demo_recipe import DemoSettings, train_config
+from .demo import prepare_synthetic_data
 
 DESCRIPTIONS = {
     "I": "baseline (monodepth2 + PWC-Net)",

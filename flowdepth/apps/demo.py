@@ -8,97 +8,26 @@ measured times); ``steps`` scales the training.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from ..data.kitti import KittiFlowDataset
-from ..data.synthetic import SyntheticConfig, generate_dataset
+from ..data.synthetic import generate_dataset, holds_dataset
 from ..evaluate import format_table, write_json
 from ..evaluate.runner import evaluate_model, find_dataset_roots
 from ..inference import network_input
-from ..progress import progress_enabled
+from ..train.demo_recipe import DemoSettings, synthetic_config, train_config
 from ..viz import prediction_panel, save_png
 
-
-@dataclass(frozen=True)
-class DemoSettings:
-    """Sizes of the demo run (the defaults take 9-21 minutes on 2 CPU cores).
-
-    12 rendered sequences, the last 2 held out for testing: with the earlier 3 training
-    sequences the network fitted its few scenes and predicted nearly zero flow on the test
-    scene, while rendering costs seconds.
-    """
-
-    height: int = 64
-    width: int = 192
-    sequences: int = 12
-    test_sequences: int = 2
-    frames_per_sequence: int = 24
-    batch_size: int = 4
-    # 200 flow steps, not 250: the matching term makes a flow step ~1.3x as long, and this
-    # keeps the demo's wall time (docs/training.md has the step costs).
-    steps: tuple[int, int, int] = (150, 200, 40)  # depth, flow, f2d stages
-    # The paper's stage rates (the flow stage's scales then speed up the flow branch). A 2x
-    # stage rate, once used to make up for the short run, ended variant II trained on its
-    # own test frames at 0.94x the zero-flow EPE instead of 0.65x (docs/training.md).
-    learning_rates: tuple[float, float, float] = (1e-4, 1e-4, 1e-5)
-    warmup_steps: int = 50
-    variant: str = "VI"
-    seed: int = 0
-    panels: int = 3
-    # "float32", "bfloat16" or "auto" (flowdepth.train.precision): bfloat16 autocast for the
-    # networks, float32 weights, losses, warps and cost volumes.
-    precision: str = "float32"
-
-
-def train_config(settings: DemoSettings, raw_root: Path, run_dir: Path, threads: int | None):
-    """The :class:`TrainConfig` of a demo-sized run of ``settings.variant``."""
-    from ..train import TrainConfig
-    from ..train.config import DataConfig, OptimizerConfig, paper_stages
-
-    # the paper's stages and their rate scales, at the demo's rates and lengths
-    stages = [
-        dataclasses.replace(stage, epochs=10_000, lr=lr, max_steps=steps)
-        for stage, steps, lr in zip(
-            paper_stages(), settings.steps, settings.learning_rates, strict=True
-        )
-    ]
-    return TrainConfig(
-        variant=settings.variant,
-        data=DataConfig(
-            root=str(raw_root),
-            height=settings.height,
-            width=settings.width,
-            generate_if_missing=False,
-        ),
-        stages=stages,
-        optimizer=OptimizerConfig(warmup_steps=settings.warmup_steps),
-        batch_size=settings.batch_size,
-        seed=settings.seed,
-        precision=settings.precision,
-        threads=threads,
-        output_dir=str(run_dir),
-        log_every=10,
-        progress=progress_enabled(),  # flowdepth --quiet turns the trainer's bar off too
-    )
+__all__ = ["DemoSettings", "flow_summary", "prepare_synthetic_data", "run_demo"]
 
 
 def prepare_synthetic_data(data_dir: Path, settings: DemoSettings) -> Path:
     """Render the demo's synthetic data into ``data_dir`` unless the same config is there."""
-    synthetic = SyntheticConfig(
-        height=settings.height,
-        width=settings.width,
-        num_sequences=settings.sequences,
-        num_test_sequences=settings.test_sequences,
-        frames_per_sequence=settings.frames_per_sequence,
-        seed=settings.seed,
-    )
-    marker = data_dir / "synthetic_config.json"
-    if marker.is_file() and json.loads(marker.read_text()) == synthetic.to_dict():
+    synthetic = synthetic_config(settings)
+    if holds_dataset(data_dir, synthetic):
         print(f"using the synthetic data already in {data_dir}")
         return data_dir
     print(f"rendering synthetic driving scenes into {data_dir} ...")

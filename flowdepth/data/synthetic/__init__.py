@@ -8,6 +8,12 @@ for the layout. ``flowdepth generate --out DIR`` does the same from the command 
 """
 
 from .config import SyntheticConfig
-from .write import DatasetSummary, drive_folder, generate_dataset
+from .write import DatasetSummary, drive_folder, generate_dataset, holds_dataset
 
-__all__ = ["DatasetSummary", "SyntheticConfig", "drive_folder", "generate_dataset"]
+__all__ = [
+    "DatasetSummary",
+    "SyntheticConfig",
+    "drive_folder",
+    "generate_dataset",
+    "holds_dataset",
+]

@@ -49,6 +49,7 @@ from .render import pair_truth, render_frame
 from .scene import make_sequence
 
 # KITTI's velodyne sits 0.27 m in front of and 0.08 m above camera 0; axes x fwd, y left, z up.
+CONFIG_FILE = "synthetic_config.json"
 _VELO_TO_CAM_R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 _VELO_TO_CAM_T = np.array([0.0, -0.08, -0.27])
 
@@ -116,6 +117,13 @@ def _write_sequence(args: tuple[SyntheticConfig, str, int]) -> list[np.ndarray]:
     return test_depths
 
 
+def holds_dataset(out_dir: str | Path, config: SyntheticConfig) -> bool:
+    """``out_dir`` holds a finished rendering of ``config`` (its config file, written last by
+    :func:`generate_dataset`, equals ``config``)."""
+    marker = Path(out_dir) / CONFIG_FILE
+    return marker.is_file() and json.loads(marker.read_text()) == config.to_dict()
+
+
 def generate_dataset(
     out_dir: str | Path, config: SyntheticConfig | None = None, workers: int = 1
 ) -> DatasetSummary:
@@ -129,9 +137,10 @@ def generate_dataset(
     out = Path(out_dir)
     raw = out / "raw"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "synthetic_config.json").write_text(
-        json.dumps(config.to_dict(), sort_keys=True, indent=1) + "\n"
-    )
+    # The config file marks a finished dataset (:func:`holds_dataset`): it is written last, so
+    # an interrupted rendering is rendered again instead of being taken for complete.
+    marker = out / CONFIG_FILE
+    marker.unlink(missing_ok=True)
     W, H = config.width, config.height
     K = intrinsics_matrix(config.fx * W, config.fy * H, config.cx * W, config.cy * H)
     write_cam_to_cam(raw / config.date / "calib_cam_to_cam.txt", K, W, H)
@@ -181,6 +190,7 @@ def generate_dataset(
     if pair_lines:
         (flow_root / "training").mkdir(parents=True, exist_ok=True)
         (flow_root / "training" / "pairs.txt").write_text("".join(pair_lines))
+    marker.write_text(json.dumps(config.to_dict(), sort_keys=True, indent=1) + "\n")
     total = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     return DatasetSummary(
         out_dir=out,
