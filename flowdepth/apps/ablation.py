@@ -54,11 +54,11 @@ DESCRIPTIONS = {
     "VI": "IV + dual-head",
 }
 QUICK_STEPS = (20, 20, 10)
-# 6 variants x 3 seeds: 3 depth stages of 150 steps, then 18 runs of 140 + 30 steps, 2 at a
-# time on 1 thread each (on a 2-core EPYC VM a depth stage takes 8 min and a run 17-20 min side
-# by side at 64x192, batch 4): ~3 h there, ~1.3 h on a 2-core Sapphire Rapids VM (a step ~2.3x
-# as fast).
-FULL_STEPS = (150, 140, 30)
+# The demo's steps, so the demo's trained VI is one cell of the table. 6 variants x 3 seeds:
+# 3 depth stages of 150 steps, then 18 runs of 200 + 40 steps, 2 at a time on 1 thread each
+# at 64x192, batch 4: 102 min in all on a 2-core AVX-512 (Zen 5) EPYC VM (docs/ablation.md);
+# an AVX2-only EPYC VM takes about 2.3x as long.
+FULL_STEPS = DemoSettings().steps
 CHECKPOINT_EVERY = 50
 # The network each seed's shared depth stage is trained in.
 DEPTH_STAGE_NETWORK = "VI"
