@@ -48,8 +48,9 @@ from .geometry import intrinsics_matrix
 from .render import pair_truth, render_frame
 from .scene import make_sequence
 
-# KITTI's velodyne sits 0.27 m in front of and 0.08 m above camera 0; axes x fwd, y left, z up.
+# Written last by generate_dataset: its presence marks a finished rendering of the config it holds.
 CONFIG_FILE = "synthetic_config.json"
+# KITTI's velodyne sits 0.27 m in front of and 0.08 m above camera 0; axes x fwd, y left, z up.
 _VELO_TO_CAM_R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 _VELO_TO_CAM_T = np.array([0.0, -0.08, -0.27])
 
