@@ -140,13 +140,18 @@ def test_warp_correlation_gradcheck_float64(backend):
 
 @pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
 @pytest.mark.parametrize("keep_feature_cost", [True, False])
-def test_cpp_dual_head_backward_equals_weighted_correlation_backward(keep_feature_cost):
+# channel counts around the kernels' blocks of 4 (partial blocks of 1-3), heads 1-3
+@pytest.mark.parametrize("channels, heads", [(5, 2), (1, 1), (2, 3), (3, 2), (8, 1), (6, 3)])
+def test_cpp_dual_head_backward_equals_weighted_correlation_backward(
+    keep_feature_cost, channels, heads
+):
     """The fused backward op equals two plain correlation backwards of the weighted gradient:
     (grad * mask cost) for the features, (grad * feature cost) for the masks."""
     ops = torch.ops.flowdepth_ops
-    torch.manual_seed(11)
-    f1, f2 = torch.randn(2, 5, 7, 19, dtype=torch.float64), torch.randn(2, 5, 7, 19).double()
-    m1, m2 = torch.rand(2, 2, 7, 19, dtype=torch.float64), torch.rand(2, 2, 7, 19).double()
+    torch.manual_seed(11 + channels + 7 * heads)
+    f1 = torch.randn(2, channels, 7, 19, dtype=torch.float64)
+    f2 = torch.randn(2, channels, 7, 19, dtype=torch.float64)
+    m1, m2 = (torch.rand(2, heads, 7, 19, dtype=torch.float64) for _ in range(2))
     grad = torch.randn(2, 25, 7, 19, dtype=torch.float64).transpose(2, 3).contiguous()
     grad = grad.transpose(2, 3)  # non-contiguous incoming gradient
     feature_cost = ops.correlation_forward(f1, f2, 2, 1)

@@ -169,7 +169,7 @@ std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
 // weighted by the feature cost volume, the weights applied as the gradient rows are read (no
 // grad * cost temporaries) and both weighted terms taken from one read of the gradient per
 // side. `feature_cost` is the forward's, or empty to recompute it; the mask cost (K channels)
-// is recomputed.
+// is recomputed row by row inside the gradient kernels, never stored.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation_backward_cpu(
     const at::Tensor& grad_output, const at::Tensor& f1, const at::Tensor& m1, const at::Tensor& f2,
     const at::Tensor& m2, const at::Tensor& feature_cost, int64_t max_displacement,
@@ -194,17 +194,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
   const auto feature_volume = saved
                                   ? feature_cost.contiguous()
                                   : correlation_forward_cpu(a, b, max_displacement, dilation_patch);
-  const auto mask_cost = correlation_forward_cpu(ma, mb, max_displacement, dilation_patch);
   const auto go = grad_output.contiguous();
   AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "dual_head_correlation_backward_cpu", [&] {
-    const scalar_t* by_mask = mask_cost.const_data_ptr<scalar_t>();
     const scalar_t* by_feature = feature_volume.const_data_ptr<scalar_t>();
     const int64_t C = gf.channels, K = gm.channels;
+    const RecomputedCost<scalar_t> by_mask{ma.const_data_ptr<scalar_t>(),
+                                           mb.const_data_ptr<scalar_t>(), K};
     run_gradient_terms<scalar_t>(
         go,
-        {{by_mask, b.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), C},
+        {{nullptr, b.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), C, by_mask},
          {by_feature, mb.const_data_ptr<scalar_t>(), grad_m1.mutable_data_ptr<scalar_t>(), K}},
-        {{by_mask, a.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), C},
+        {{nullptr, a.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), C, by_mask},
          {by_feature, ma.const_data_ptr<scalar_t>(), grad_m2.mutable_data_ptr<scalar_t>(), K}},
         gf);
   });

@@ -310,195 +310,315 @@ void fill_padded_row(scalar_t* padded, const scalar_t* row, const CorrelationGeo
   }
 }
 
-// fill_padded_row of row[x] * weight[x] (weight may be null: the row itself).
-template <typename scalar_t>
-void fill_padded_product(scalar_t* padded, const scalar_t* row, const scalar_t* weight,
-                         const CorrelationGeometry& g) {
-  if (weight == nullptr) return fill_padded_row(padded, row, g);
-  scalar_t* middle = padded + g.reach();
-  for (int64_t x = 0; x < g.width; ++x) middle[x] = row[x] * weight[x];
-}
-
-// dst[k][x] += sum_{j < D} a[j][x] * b[k][x + b_offset[j]] for the kChannelBlock channels k and
-// x in [0, W): one load of a[j][x] feeds all the channels, and two lane vectors of x per channel
-// stay in registers across the D terms (j ascending: a fixed summation order).
-template <typename scalar_t>
+// dst[k][x] += sum_{j < D} a[j][x] * b[k][x + b_offset[j]] for the N channels k and x in
+// [0, W): one load of a[j][x] feeds all the channels, and two lane vectors of x per channel stay
+// in registers across the D terms (j ascending: a fixed summation order, whatever N).
+template <int N, typename scalar_t>
 inline void accumulate_channel_block(scalar_t* const* dst, const scalar_t* const* a,
                                      const scalar_t* const* b, const int64_t* b_offset, int64_t D,
                                      int64_t W) {
-  static_assert(kChannelBlock == 4, "the loop below is written for 4 channels");
   using V = Vec<scalar_t>;
   constexpr int64_t L = Simd<scalar_t>::lanes;
   int64_t x0 = 0;
   for (; x0 + 2 * L <= W; x0 += 2 * L) {
-    V s[kChannelBlock][2];
-    for (int k = 0; k < kChannelBlock; ++k) {
+    V s[N][2];
+    for (int k = 0; k < N; ++k) {
       s[k][0] = load_lanes(dst[k] + x0);
       s[k][1] = load_lanes(dst[k] + x0 + L);
     }
     for (int64_t j = 0; j < D; ++j) {
       const V a0 = load_lanes(a[j] + x0);
       const V a1 = load_lanes(a[j] + x0 + L);
-      for (int k = 0; k < kChannelBlock; ++k) {
+      for (int k = 0; k < N; ++k) {
         const scalar_t* bk = b[k] + b_offset[j] + x0;
         s[k][0] += a0 * load_lanes(bk);
         s[k][1] += a1 * load_lanes(bk + L);
       }
     }
-    for (int k = 0; k < kChannelBlock; ++k) {
+    for (int k = 0; k < N; ++k) {
       store_lanes(dst[k] + x0, s[k][0]);
       store_lanes(dst[k] + x0 + L, s[k][1]);
     }
   }
   for (int64_t x = x0; x < W; ++x) {
-    for (int64_t c = 0; c < kChannelBlock; ++c) {
-      scalar_t sum = dst[c][x];
-      for (int64_t j = 0; j < D; ++j) sum += a[j][x] * b[c][b_offset[j] + x];
-      dst[c][x] = sum;
+    for (int k = 0; k < N; ++k) {
+      scalar_t sum = dst[k][x];
+      for (int64_t j = 0; j < D; ++j) sum += a[j][x] * b[k][b_offset[j] + x];
+      dst[k][x] = sum;
     }
   }
 }
 
+// accumulate_channel_block over the first n (1 .. kChannelBlock) channels of a block, so a
+// term's last, partial block (or the K = 2 masks) costs only its real channels.
+template <typename scalar_t>
+inline void accumulate_channels(scalar_t* const* dst, const scalar_t* const* a,
+                                const scalar_t* const* b, const int64_t* b_offset, int64_t D,
+                                int64_t W, int64_t n) {
+  static_assert(kChannelBlock == 4, "the cases below are written for blocks of 4 channels");
+  switch (n) {
+    case 4:
+      return accumulate_channel_block<4>(dst, a, b, b_offset, D, W);
+    case 3:
+      return accumulate_channel_block<3>(dst, a, b, b_offset, D, W);
+    case 2:
+      return accumulate_channel_block<2>(dst, a, b, b_offset, D, W);
+    default:
+      return accumulate_channel_block<1>(dst, a, b, b_offset, D, W);
+  }
+}
+
+// The rows of a RecomputedCost a gradient kernel needs at one time: K rows of `first` (at the
+// row whose gradient entries are read) and K zero-padded rows of `second` (at that row shifted
+// by the displacement row), from which column(j) forms one row of the cost volume.
+template <typename scalar_t>
+class RecomputedRows {
+ public:
+  RecomputedRows(const RecomputedCost<scalar_t>& cost, const CorrelationGeometry& g)
+      : cost_(cost),
+        g_(g),
+        first_(cost.channels),
+        second_(cost.channels * g.padded_width(), scalar_t(0)),
+        row_(g.width),
+        scale_(scalar_t(1) / scalar_t(std::max<int64_t>(cost.channels, 1))) {}
+
+  bool active() const { return cost_.first != nullptr; }
+
+  void set_first_row(int64_t b, int64_t y) {
+    for (int64_t k = 0; k < cost_.channels; ++k) {
+      first_[k] = cost_.first + (b * cost_.channels + k) * g_.plane() + y * g_.width;
+    }
+  }
+
+  // Row y2 of `second`, zeros when it lies outside the image.
+  void set_second_row(int64_t b, int64_t y2) {
+    const bool inside = y2 >= 0 && y2 < g_.height;
+    for (int64_t k = 0; k < cost_.channels; ++k) {
+      const scalar_t* src = cost_.second + (b * cost_.channels + k) * g_.plane() + y2 * g_.width;
+      fill_padded_row(second_.data() + k * g_.padded_width(), inside ? src : nullptr, g_);
+    }
+  }
+
+  // cost[x] = (1/K) sum_k first[k][x] * second[k][x + dx_j], k ascending (the order of the
+  // forward kernel's channel loop), for the current rows.
+  const scalar_t* column(int64_t j) {
+    const int64_t W = g_.width, offset = g_.column_offset(j);
+    scalar_t* cost = row_.data();
+    std::fill(cost, cost + W, scalar_t(0));
+    for (int64_t k = 0; k < cost_.channels; ++k) {
+      const scalar_t* a = first_[k];
+      const scalar_t* s = second_.data() + k * g_.padded_width() + offset;
+      for (int64_t x = 0; x < W; ++x) cost[x] += a[x] * s[x];
+    }
+    for (int64_t x = 0; x < W; ++x) cost[x] *= scale_;
+    return cost;
+  }
+
+ private:
+  RecomputedCost<scalar_t> cost_;
+  const CorrelationGeometry& g_;
+  std::vector<const scalar_t*> first_;
+  std::vector<scalar_t> second_, row_;
+  scalar_t scale_;
+};
+
+// Per-task state of the gradient kernels: for each term, its weighted gradient rows a[j] of the
+// current displacement row and, when its weight is recomputed, the rows that takes.
+template <typename scalar_t>
+struct WeightedRows {
+  WeightedRows(const GradientTerm<scalar_t>* terms, int64_t count, const CorrelationGeometry& g,
+               int64_t row_stride)
+      : stride(row_stride),
+        a(count * g.size()),
+        products(count * g.size() * row_stride, scalar_t(0)) {
+    for (int64_t t = 0; t < count; ++t) recomputed.emplace_back(terms[t].recomputed, g);
+  }
+
+  // a[t*D + j] points at grad_row(j) times term t's weight (at grad_row(j) itself when the term
+  // has none). Each gradient row is read once for all the terms. `into` is where, inside a
+  // product row of `stride` entries, the W products go.
+  template <typename GradRow, typename WeightRow>
+  void weigh(const GradientTerm<scalar_t>* terms, int64_t count, const CorrelationGeometry& g,
+             int64_t into, GradRow&& grad_row, WeightRow&& weight_row) {
+    const int64_t D = g.size(), W = g.width;
+    for (int64_t j = 0; j < D; ++j) {
+      const scalar_t* gj = grad_row(j);
+      for (int64_t t = 0; t < count; ++t) {
+        const scalar_t* w = terms[t].weight != nullptr ? weight_row(terms[t].weight, j)
+                            : recomputed[t].active()   ? recomputed[t].column(j)
+                                                       : nullptr;
+        scalar_t* product = products.data() + (t * D + j) * stride;
+        if (w == nullptr && into == 0) {
+          a[t * D + j] = gj;
+          continue;
+        }
+        if (w != nullptr) {
+          for (int64_t x = 0; x < W; ++x) product[into + x] = gj[x] * w[x];
+        } else {
+          std::copy(gj, gj + W, product + into);
+        }
+        a[t * D + j] = product;
+      }
+    }
+  }
+
+  int64_t stride;
+  std::vector<const scalar_t*> a;
+  std::vector<scalar_t> products;
+  std::vector<RecomputedRows<scalar_t>> recomputed;
+};
+
+// Zeroes the rows (b, y) of every term's output.
+template <typename scalar_t>
+void zero_output_rows(const GradientTerm<scalar_t>* terms, int64_t count,
+                      const CorrelationGeometry& g, int64_t b, int64_t y) {
+  for (int64_t t = 0; t < count; ++t) {
+    scalar_t* out = terms[t].out + b * terms[t].channels * g.plane() + y * g.width;
+    for (int64_t c = 0; c < terms[t].channels; ++c) {
+      std::fill(out + c * g.plane(), out + c * g.plane() + g.width, scalar_t(0));
+    }
+  }
+}
+
+// Divides the rows (b, y) of every term's output by its channel count.
+template <typename scalar_t>
+void normalise_output_rows(const GradientTerm<scalar_t>* terms, int64_t count,
+                           const CorrelationGeometry& g, int64_t b, int64_t y) {
+  for (int64_t t = 0; t < count; ++t) {
+    const int64_t C = terms[t].channels;
+    const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
+    scalar_t* out = terms[t].out + b * C * g.plane() + y * g.width;
+    for (int64_t c = 0; c < C; ++c) {
+      scalar_t* dst = out + c * g.plane();
+      for (int64_t x = 0; x < g.width; ++x) dst[x] /= norm;
+    }
+  }
+}
+
+// Adds to the rows `out_row` (b, row) of term t's output sum_j a[j][x] * other[c, other_row,
+// x + offset[j]] for every channel c, kChannelBlock channels at a time through zero-padded
+// copies of the other operand's rows (zeros where other_row is null).
+template <typename scalar_t>
+void accumulate_term(const GradientTerm<scalar_t>& term, const scalar_t* const* a,
+                     const scalar_t* other_row, scalar_t* out_row, const int64_t* offset,
+                     scalar_t* padded, const CorrelationGeometry& g) {
+  const int64_t C = term.channels, PW = g.padded_width();
+  for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
+    const int64_t n = std::min(kChannelBlock, C - c0);
+    scalar_t* dst[kChannelBlock];
+    const scalar_t* rows[kChannelBlock];
+    for (int64_t k = 0; k < n; ++k) {
+      const int64_t c = c0 + k;
+      fill_padded_row(padded + k * PW, other_row != nullptr ? other_row + c * g.plane() : nullptr,
+                      g);
+      dst[k] = out_row + c * g.plane();
+      rows[k] = padded + k * PW;
+    }
+    accumulate_channels(dst, a, rows, offset, g.size(), g.width, n);
+  }
+}
+
+// The multiply-adds of one output row, for row_grain.
+template <typename scalar_t>
+int64_t gradient_work(const GradientTerm<scalar_t>* terms, int64_t count,
+                      const CorrelationGeometry& g) {
+  int64_t channels = 0;
+  for (int64_t t = 0; t < count; ++t) channels += terms[t].channels + terms[t].recomputed.channels;
+  return std::max<int64_t>(1, g.size() * g.size() * channels * g.width);
+}
+
 // grad_f1[b, c, y, x] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f2[b, c, y + dy_i, x + dx_j]
-// for each of the `count` terms (term.other = f2, term.out = grad_f1, term.weight multiplying
-// grad element-wise as it is read: the gradient of sum(grad * weight * out) without forming
-// grad * weight). Each task reads its rows of grad once for all the terms. Channels
-// kChannelBlock at a time; a block's missing channels write to a scratch row.
+// for each of the `count` terms (term.other = f2, term.out = grad_f1, the term's weight
+// multiplying grad element-wise as it is read: the gradient of sum(grad * weight * out) without
+// forming grad * weight). Each task reads its rows of grad once for all the terms.
 template <typename scalar_t>
 void correlation_grad_f1_kernel(const scalar_t* grad, const GradientTerm<scalar_t>* terms,
                                 int64_t count, const CorrelationGeometry& g) {
   const int64_t D = g.size(), W = g.width, H = g.height;
-  const int64_t PW = g.padded_width();
-  int64_t channels = 0;
-  for (int64_t t = 0; t < count; ++t) channels += terms[t].channels;
-  const int64_t work = std::max<int64_t>(1, D * D * channels * W);
   std::vector<int64_t> b_offset(D);
   for (int64_t j = 0; j < D; ++j) b_offset[j] = g.column_offset(j);
-  at::parallel_for(0, g.batch * H, row_grain(work), [&](int64_t begin, int64_t end) {
-    std::vector<scalar_t> padded(kChannelBlock * PW), scratch(W), weighted(D * W);
-    std::vector<const scalar_t*> a(D);
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t b = row / H, y = row % H;
-      const scalar_t* gb = grad + b * D * D * g.plane() + y * W;
-      for (int64_t t = 0; t < count; ++t) {
-        const int64_t C = terms[t].channels;
-        scalar_t* out = terms[t].out + b * C * g.plane() + y * W;
-        for (int64_t c = 0; c < C; ++c) std::fill(out + c * g.plane(), out + c * g.plane() + W, 0);
-      }
-      for (int64_t i = 0; i < D; ++i) {
-        const int64_t y2 = y + g.row_shift(i);
-        const bool inside = y2 >= 0 && y2 < H;
-        for (int64_t t = 0; t < count; ++t) {
-          const auto& term = terms[t];
-          const int64_t C = term.channels;
-          const scalar_t* wb =
-              term.weight != nullptr ? term.weight + b * D * D * g.plane() + y * W : nullptr;
-          const scalar_t* f2b = term.other + b * C * g.plane();
-          scalar_t* gf1b = term.out + b * C * g.plane() + y * W;
-          for (int64_t j = 0; j < D; ++j) {
-            const int64_t at = (i * D + j) * g.plane();
-            if (wb == nullptr) {
-              a[j] = gb + at;
-              continue;
-            }
-            scalar_t* product = weighted.data() + j * W;
-            for (int64_t x = 0; x < W; ++x) product[x] = gb[at + x] * wb[at + x];
-            a[j] = product;
+  at::parallel_for(
+      0, g.batch * H, row_grain(gradient_work(terms, count, g)), [&](int64_t begin, int64_t end) {
+        WeightedRows<scalar_t> weighted(terms, count, g, W);
+        std::vector<scalar_t> padded(kChannelBlock * g.padded_width(), scalar_t(0));
+        for (int64_t row = begin; row < end; ++row) {
+          const int64_t b = row / H, y = row % H;
+          const int64_t row_offset = b * D * D * g.plane() + y * W;
+          zero_output_rows(terms, count, g, b, y);
+          for (int64_t t = 0; t < count; ++t) {
+            if (weighted.recomputed[t].active()) weighted.recomputed[t].set_first_row(b, y);
           }
-          for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
-            scalar_t* dst[kChannelBlock];
-            const scalar_t* rows[kChannelBlock];
-            for (int64_t k = 0; k < kChannelBlock; ++k) {
-              const int64_t c = c0 + k;
-              const bool real = c < C;
-              fill_padded_row(padded.data() + k * PW,
-                              real && inside ? f2b + c * g.plane() + y2 * W : nullptr, g);
-              dst[k] = real ? gf1b + c * g.plane() : scratch.data();
-              rows[k] = padded.data() + k * PW;
+          for (int64_t i = 0; i < D; ++i) {
+            const int64_t y2 = y + g.row_shift(i);
+            const bool inside = y2 >= 0 && y2 < H;
+            for (int64_t t = 0; t < count; ++t) {
+              if (weighted.recomputed[t].active()) weighted.recomputed[t].set_second_row(b, y2);
             }
-            accumulate_channel_block(dst, a.data(), rows, b_offset.data(), D, W);
+            const int64_t at = row_offset + i * D * g.plane();
+            weighted.weigh(
+                terms, count, g, 0, [&](int64_t j) { return grad + at + j * g.plane(); },
+                [&](const scalar_t* weight, int64_t j) { return weight + at + j * g.plane(); });
+            for (int64_t t = 0; t < count; ++t) {
+              const auto& term = terms[t];
+              const int64_t C = term.channels;
+              const scalar_t* other_row =
+                  inside ? term.other + b * C * g.plane() + y2 * W : nullptr;
+              accumulate_term(term, weighted.a.data() + t * D, other_row,
+                              term.out + b * C * g.plane() + y * W, b_offset.data(), padded.data(),
+                              g);
+            }
           }
+          normalise_output_rows(terms, count, g, b, y);
         }
-      }
-      for (int64_t t = 0; t < count; ++t) {
-        const int64_t C = terms[t].channels;
-        const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
-        scalar_t* out = terms[t].out + b * C * g.plane() + y * W;
-        for (int64_t c = 0; c < C; ++c) {
-          scalar_t* dst = out + c * g.plane();
-          for (int64_t x = 0; x < W; ++x) dst[x] /= norm;
-        }
-      }
-    }
-  });
+      });
 }
 
 // grad_f2[b, c, y2, x2] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f1[b, c, y, x]
 // with (y, x) = (y2 - dy_i, x2 - dx_j) inside the image, for each term (term.other = f1,
-// term.out = grad_f2, term.weight as in correlation_grad_f1_kernel). Gathered per output row of
+// term.out = grad_f2, the weight as in correlation_grad_f1_kernel). Gathered per output row of
 // grad_f2; each task reads the grad rows it needs once for all the terms.
 template <typename scalar_t>
 void correlation_grad_f2_kernel(const scalar_t* grad, const GradientTerm<scalar_t>* terms,
                                 int64_t count, const CorrelationGeometry& g) {
   const int64_t D = g.size(), W = g.width, H = g.height;
   const int64_t PW = g.padded_width(), R = g.reach();
-  int64_t channels = 0;
-  for (int64_t t = 0; t < count; ++t) channels += terms[t].channels;
-  const int64_t work = std::max<int64_t>(1, D * D * channels * W);
   // x = x2 - dx_j sits at padded index R + x = x2 + (2R - column_offset(j)).
   std::vector<int64_t> offset(D);
   for (int64_t j = 0; j < D; ++j) offset[j] = 2 * R - g.column_offset(j);
-  at::parallel_for(0, g.batch * H, row_grain(work), [&](int64_t begin, int64_t end) {
-    std::vector<scalar_t> grad_rows(D * PW), f1_rows_padded(kChannelBlock * PW), scratch(W);
-    std::vector<const scalar_t*> a(D);
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t b = row / H, y2 = row % H;
-      const scalar_t* gb = grad + b * D * D * g.plane();
-      for (int64_t t = 0; t < count; ++t) {
-        const int64_t C = terms[t].channels;
-        scalar_t* out = terms[t].out + b * C * g.plane() + y2 * W;
-        for (int64_t c = 0; c < C; ++c) std::fill(out + c * g.plane(), out + c * g.plane() + W, 0);
-      }
-      for (int64_t i = 0; i < D; ++i) {
-        const int64_t y = y2 - g.row_shift(i);
-        if (y < 0 || y >= H) continue;
-        for (int64_t t = 0; t < count; ++t) {
-          const auto& term = terms[t];
-          const int64_t C = term.channels;
-          const scalar_t* wb =
-              term.weight != nullptr ? term.weight + b * D * D * g.plane() : nullptr;
-          const scalar_t* f1b = term.other + b * C * g.plane();
-          scalar_t* gf2b = term.out + b * C * g.plane() + y2 * W;
-          for (int64_t j = 0; j < D; ++j) {
-            const int64_t at = (i * D + j) * g.plane() + y * W;
-            fill_padded_product(grad_rows.data() + j * PW, gb + at,
-                                wb != nullptr ? wb + at : nullptr, g);
-            a[j] = grad_rows.data() + j * PW + offset[j];
+  at::parallel_for(
+      0, g.batch * H, row_grain(gradient_work(terms, count, g)), [&](int64_t begin, int64_t end) {
+        // Product rows are padded: the gather reads them at x2 + offset[j].
+        WeightedRows<scalar_t> weighted(terms, count, g, PW);
+        std::vector<scalar_t> padded(kChannelBlock * PW, scalar_t(0));
+        std::vector<const scalar_t*> a(count * D);
+        for (int64_t row = begin; row < end; ++row) {
+          const int64_t b = row / H, y2 = row % H;
+          zero_output_rows(terms, count, g, b, y2);
+          for (int64_t t = 0; t < count; ++t) {
+            if (weighted.recomputed[t].active()) weighted.recomputed[t].set_second_row(b, y2);
           }
-          for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
-            scalar_t* dst[kChannelBlock];
-            const scalar_t* rows[kChannelBlock];
-            for (int64_t k = 0; k < kChannelBlock; ++k) {
-              const int64_t c = c0 + k;
-              const bool real = c < C;
-              fill_padded_row(f1_rows_padded.data() + k * PW,
-                              real ? f1b + c * g.plane() + y * W : nullptr, g);
-              dst[k] = real ? gf2b + c * g.plane() : scratch.data();
-              rows[k] = f1_rows_padded.data() + k * PW;
+          for (int64_t i = 0; i < D; ++i) {
+            const int64_t y = y2 - g.row_shift(i);
+            if (y < 0 || y >= H) continue;
+            for (int64_t t = 0; t < count; ++t) {
+              if (weighted.recomputed[t].active()) weighted.recomputed[t].set_first_row(b, y);
             }
-            accumulate_channel_block(dst, a.data(), rows, offset.data(), D, W);
+            const int64_t at = b * D * D * g.plane() + i * D * g.plane() + y * W;
+            weighted.weigh(
+                terms, count, g, R, [&](int64_t j) { return grad + at + j * g.plane(); },
+                [&](const scalar_t* weight, int64_t j) { return weight + at + j * g.plane(); });
+            for (int64_t t = 0; t < count; ++t) {
+              for (int64_t j = 0; j < D; ++j) a[t * D + j] = weighted.a[t * D + j] + offset[j];
+            }
+            for (int64_t t = 0; t < count; ++t) {
+              const auto& term = terms[t];
+              const int64_t C = term.channels;
+              accumulate_term(term, a.data() + t * D, term.other + b * C * g.plane() + y * W,
+                              term.out + b * C * g.plane() + y2 * W, offset.data(), padded.data(),
+                              g);
+            }
           }
+          normalise_output_rows(terms, count, g, b, y2);
         }
-      }
-      for (int64_t t = 0; t < count; ++t) {
-        const int64_t C = terms[t].channels;
-        const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
-        scalar_t* out = terms[t].out + b * C * g.plane() + y2 * W;
-        for (int64_t c = 0; c < C; ++c) {
-          scalar_t* dst = out + c * g.plane();
-          for (int64_t x = 0; x < W; ++x) dst[x] /= norm;
-        }
-      }
-    }
-  });
+      });
 }
