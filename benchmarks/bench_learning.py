@@ -85,8 +85,67 @@ def test_precision_curves_reads_the_trainer_log_and_compares_the_seed_spread(tmp
     assert summary["metrics"]["epe"]["within_spread"]  # 3.2 against 3.2 +- 0.28
     assert summary["speed"]["flow"]["speedup_min"] == pytest.approx(2.0)
     assert summary["speed"]["flow"]["speedup_max"] == pytest.approx(2.2)
+    # bfloat16 3.2 +- 0.14 against float32 3.2 +- 0.28 over 2 seeds each
+    assert summary["metrics"]["epe"]["difference"] == pytest.approx(0.0, abs=1e-12)
+    assert summary["metrics"]["epe"]["standard_error"] == pytest.approx(
+        (0.08 / 2 + 0.02 / 2) ** 0.5
+    )
     runs[1]["epe"] = runs[3]["epe"] = 4.5  # far outside float32's spread
     assert not precision_curves.summarise(runs)["metrics"]["epe"]["within_spread"]
+
+
+def test_precision_curves_continues_from_the_runs_it_finished(tmp_path, monkeypatch, capsys):
+    """A finished run's result.json is read back, a run stopped midway (no result) is trained
+    anew from an empty folder, and kept runs of other steps are refused."""
+    import precision_curves
+
+    trained = []
+
+    def train_and_evaluate(steps, data_dir, run_dir, precision, seed, tail):
+        assert not run_dir.exists() or not any(run_dir.iterdir())  # the partial run is gone
+        trained.append((precision, seed))
+        run_dir.mkdir(parents=True, exist_ok=True)
+        metrics = dict.fromkeys(precision_curves.METRICS, 1.0 + seed)
+        return {"precision": precision, "seed": seed, "steps": list(steps)} | {
+            "seconds_per_step": {"flow": 1.0},
+            **metrics,
+        }
+
+    monkeypatch.setattr(precision_curves, "train_and_evaluate", train_and_evaluate)
+    monkeypatch.setattr(precision_curves, "prepare_data", lambda out, config: out)
+    threads = torch.get_num_threads()
+    try:
+        argv = [
+            "--seeds",
+            "1",
+            "--steps",
+            "1,2,1",
+            "--threads",
+            str(threads),
+            "--out",
+            str(tmp_path),
+        ]
+        assert precision_curves.main(argv) == 0
+        assert trained == [("float32", 0), ("bfloat16", 0)]
+        stopped = tmp_path / "float32_seed1"
+        stopped.mkdir()
+        (stopped / "metrics.jsonl").write_text("{}\n")
+        trained.clear()
+        assert precision_curves.main([*argv[:1], "2", *argv[2:]]) == 0
+        assert trained == [("float32", 1), ("bfloat16", 1)]
+        report = json.loads((tmp_path / "precision.json").read_text())
+        assert [(r["precision"], r["seed"]) for r in report["runs"]] == [
+            ("float32", 0),
+            ("bfloat16", 0),
+            ("float32", 1),
+            ("bfloat16", 1),
+        ]
+        assert report["summary"]["metrics"]["epe"]["difference"] == pytest.approx(0.0)
+        with pytest.raises(SystemExit, match="not \\[1, 3, 1\\]"):
+            precision_curves.main([*argv[:3], "1,3,1", *argv[4:]])
+    finally:
+        torch.set_flush_denormal(False)  # main() sets it, as a benchmark run does
+    capsys.readouterr()
 
 
 def test_precision_curves_trains_the_demo_recipe_at_its_steps_seed_and_precision(

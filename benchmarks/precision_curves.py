@@ -10,8 +10,13 @@ pairs like the demo. Prints, and writes to ``OUT/precision.json``:
 - per run: seconds per step of each stage (the trainer's own timing), the final depth and flow
   losses (mean of the stage's last ``--tail`` logged values), abs rel, EPE and EPE-noc;
 - per precision: mean ± std over the seeds, and for bfloat16 whether each mean lies within
-  the seeds' spread (|mean difference| <= the larger of the two stds) and its speed against
+  the seeds' spread (|mean difference| <= the larger of the two stds), the difference of the
+  means with its standard error (sqrt(std32^2 / n32 + std16^2 / n16)), and its speed against
   float32, per stage.
+
+Each finished run leaves ``OUT/<precision>_seed<k>/result.json``; a later call with the same
+``--out`` reads those back instead of training again (a run stopped midway is trained anew), so
+a stopped benchmark continues where it was, and ``--seeds`` can be raised afterwards.
 
 ``auto`` is not offered: the point is to compare the two on one machine. On a CPU without AMX
 or AVX-512 BF16 bfloat16 convolutions are emulated and the bfloat16 runs take many times longer.
@@ -22,6 +27,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
+import shutil
 import statistics
 import time
 from pathlib import Path
@@ -38,6 +45,7 @@ from flowdepth.train.trainer import Trainer
 PRECISIONS = ("float32", "bfloat16")
 METRICS = ("depth_loss", "flow_loss", "abs_rel", "epe", "epe_noc")
 STAGES = ("depth", "flow", "f2d")
+RESULT_FILE = "result.json"  # a finished run's row, written last
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -95,11 +103,18 @@ def train_and_evaluate(
     return {
         "precision": precision,
         "seed": seed,
+        "steps": list(steps),
         "train_minutes": minutes,
         "seconds_per_step": seconds_per_step(log),
         **final_losses(log, tail),
         **{key: after[key] for key in ("abs_rel", "epe", "epe_noc", "zero_flow_epe")},
     }
+
+
+def finished_run(run_dir: Path) -> dict | None:
+    """The result a finished run left in ``run_dir``, or None when it has not finished."""
+    result = run_dir / RESULT_FILE
+    return json.loads(result.read_text()) if result.is_file() else None
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -110,6 +125,7 @@ def summarise(runs: list[dict]) -> dict:
     """Per precision and metric: mean and std over seeds; bfloat16's agreement and speed."""
     by_precision = {p: [r for r in runs if r["precision"] == p] for p in PRECISIONS}
     summary: dict = {"metrics": {}, "speed": {}}
+    counts = {p: len(by_precision[p]) for p in PRECISIONS}
     for key in METRICS:
         stats = {p: mean_std([r[key] for r in by_precision[p]]) for p in PRECISIONS}
         (mean32, std32), (mean16, std16) = stats["float32"], stats["bfloat16"]
@@ -117,6 +133,10 @@ def summarise(runs: list[dict]) -> dict:
         summary["metrics"][key] = {
             **{p: {"mean": m, "std": s} for p, (m, s) in stats.items()},
             "within_spread": abs(mean16 - mean32) <= allowed,
+            "difference": mean16 - mean32,
+            "standard_error": math.sqrt(
+                std32**2 / counts["float32"] + std16**2 / counts["bfloat16"]
+            ),
         }
     for stage in STAGES:
         times = {
@@ -147,12 +167,16 @@ def print_report(runs: list[dict], summary: dict) -> None:
             f"{s.get('f2d', 0):5.2f}   {r['depth_loss']:.4f}      {r['flow_loss']:.4f}     "
             f"{r['abs_rel']:.3f}  {r['epe']:.2f}  {r['epe_noc']:.2f}"
         )
-    print("\nmetric      float32 mean ± std    bfloat16 mean ± std   within the seeds' spread")
+    print(
+        "\nmetric      float32 mean ± std    bfloat16 mean ± std   within the seeds' spread"
+        "   bfloat16 - float32 ± standard error"
+    )
     for key, row in summary["metrics"].items():
         a, b = row["float32"], row["bfloat16"]
         print(
             f"{key:10s}  {a['mean']:.4f} ± {a['std']:.4f}     {b['mean']:.4f} ± {b['std']:.4f}"
-            f"      {'yes' if row['within_spread'] else 'NO'}"
+            f"      {'yes' if row['within_spread'] else 'NO ':3s}"
+            f"                     {row['difference']:+.4f} ± {row['standard_error']:.4f}"
         )
     print("\nstage  float32 s/step  bfloat16 s/step  speed-up (range over seeds)")
     for stage, row in summary["speed"].items():
@@ -178,7 +202,16 @@ def main(argv: list[str] | None = None) -> int:
     for seed in range(args.seeds):
         for precision in PRECISIONS:
             run_dir = args.out / f"{precision}_seed{seed}"
-            runs.append(train_and_evaluate(steps, data_dir, run_dir, precision, seed, args.tail))
+            runs.append(finished_run(run_dir))
+            if runs[-1] is not None and tuple(runs[-1].get("steps", ())) != steps:
+                raise SystemExit(
+                    f"{run_dir} holds a run of {runs[-1].get('steps')} steps, not {list(steps)}: "
+                    "choose another --out"
+                )
+            if runs[-1] is None:
+                shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped midway restarts
+                runs[-1] = train_and_evaluate(steps, data_dir, run_dir, precision, seed, args.tail)
+                (run_dir / RESULT_FILE).write_text(json.dumps(runs[-1], indent=2) + "\n")
             print(json.dumps(runs[-1]), flush=True)
     summary = summarise(runs)
     report = {
