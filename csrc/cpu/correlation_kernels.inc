@@ -394,8 +394,9 @@ class RecomputedRows {
   void set_second_row(int64_t b, int64_t y2) {
     const bool inside = y2 >= 0 && y2 < g_.height;
     for (int64_t k = 0; k < cost_.channels; ++k) {
-      const scalar_t* src = cost_.second + (b * cost_.channels + k) * g_.plane() + y2 * g_.width;
-      fill_padded_row(second_.data() + k * g_.padded_width(), inside ? src : nullptr, g_);
+      const scalar_t* src =
+          inside ? cost_.second + (b * cost_.channels + k) * g_.plane() + y2 * g_.width : nullptr;
+      fill_padded_row(second_.data() + k * g_.padded_width(), src, g_);
     }
   }
 
@@ -431,6 +432,7 @@ struct WeightedRows {
       : stride(row_stride),
         a(count * g.size()),
         products(count * g.size() * row_stride, scalar_t(0)) {
+    recomputed.reserve(count);
     for (int64_t t = 0; t < count; ++t) recomputed.emplace_back(terms[t].recomputed, g);
   }
 
