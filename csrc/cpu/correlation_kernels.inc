@@ -429,24 +429,38 @@ template <typename scalar_t>
 struct WeightedRows {
   WeightedRows(const GradientTerm<scalar_t>* terms, int64_t count, const CorrelationGeometry& g,
                int64_t row_stride)
-      : stride(row_stride),
+      : terms(terms),
+        count(count),
+        g(g),
+        stride(row_stride),
         a(count * g.size()),
         products(count * g.size() * row_stride, scalar_t(0)) {
     recomputed.reserve(count);
     for (int64_t t = 0; t < count; ++t) recomputed.emplace_back(terms[t].recomputed, g);
   }
 
-  // a[t*D + j] points at grad_row(j) times term t's weight (at grad_row(j) itself when the term
-  // has none). Each gradient row is read once for all the terms. `into` is where, inside a
-  // product row of `stride` entries, the W products go.
-  template <typename GradRow, typename WeightRow>
-  void weigh(const GradientTerm<scalar_t>* terms, int64_t count, const CorrelationGeometry& g,
-             int64_t into, GradRow&& grad_row, WeightRow&& weight_row) {
+  // The rows of `first` (row y) and `second` (row y2) of every recomputed weight.
+  void set_first_rows(int64_t b, int64_t y) {
+    for (auto& rows : recomputed) {
+      if (rows.active()) rows.set_first_row(b, y);
+    }
+  }
+  void set_second_rows(int64_t b, int64_t y2) {
+    for (auto& rows : recomputed) {
+      if (rows.active()) rows.set_second_row(b, y2);
+    }
+  }
+
+  // a[t*D + j] points at grad[at + j*plane ..] times term t's weight at the same place (at the
+  // gradient row itself when the term has none). Each gradient row is read once for all the
+  // terms. `into` is where, inside a product row of `stride` entries, the W products go.
+  void weigh(const scalar_t* grad, int64_t at, int64_t into) {
     const int64_t D = g.size(), W = g.width;
     for (int64_t j = 0; j < D; ++j) {
-      const scalar_t* gj = grad_row(j);
+      const int64_t row = at + j * g.plane();
+      const scalar_t* gj = grad + row;
       for (int64_t t = 0; t < count; ++t) {
-        const scalar_t* w = terms[t].weight != nullptr ? weight_row(terms[t].weight, j)
+        const scalar_t* w = terms[t].weight != nullptr ? terms[t].weight + row
                             : recomputed[t].active()   ? recomputed[t].column(j)
                                                        : nullptr;
         scalar_t* product = products.data() + (t * D + j) * stride;
@@ -464,6 +478,9 @@ struct WeightedRows {
     }
   }
 
+  const GradientTerm<scalar_t>* terms;
+  int64_t count;
+  const CorrelationGeometry& g;
   int64_t stride;
   std::vector<const scalar_t*> a;
   std::vector<scalar_t> products;
@@ -539,40 +556,33 @@ void correlation_grad_f1_kernel(const scalar_t* grad, const GradientTerm<scalar_
   const int64_t D = g.size(), W = g.width, H = g.height;
   std::vector<int64_t> b_offset(D);
   for (int64_t j = 0; j < D; ++j) b_offset[j] = g.column_offset(j);
-  at::parallel_for(
-      0, g.batch * H, row_grain(gradient_work(terms, count, g)), [&](int64_t begin, int64_t end) {
-        WeightedRows<scalar_t> weighted(terms, count, g, W);
-        std::vector<scalar_t> padded(kChannelBlock * g.padded_width(), scalar_t(0));
-        for (int64_t row = begin; row < end; ++row) {
-          const int64_t b = row / H, y = row % H;
-          const int64_t row_offset = b * D * D * g.plane() + y * W;
-          zero_output_rows(terms, count, g, b, y);
-          for (int64_t t = 0; t < count; ++t) {
-            if (weighted.recomputed[t].active()) weighted.recomputed[t].set_first_row(b, y);
-          }
-          for (int64_t i = 0; i < D; ++i) {
-            const int64_t y2 = y + g.row_shift(i);
-            const bool inside = y2 >= 0 && y2 < H;
-            for (int64_t t = 0; t < count; ++t) {
-              if (weighted.recomputed[t].active()) weighted.recomputed[t].set_second_row(b, y2);
-            }
-            const int64_t at = row_offset + i * D * g.plane();
-            weighted.weigh(
-                terms, count, g, 0, [&](int64_t j) { return grad + at + j * g.plane(); },
-                [&](const scalar_t* weight, int64_t j) { return weight + at + j * g.plane(); });
-            for (int64_t t = 0; t < count; ++t) {
-              const auto& term = terms[t];
-              const int64_t C = term.channels;
-              const scalar_t* other_row =
-                  inside ? term.other + b * C * g.plane() + y2 * W : nullptr;
-              accumulate_term(term, weighted.a.data() + t * D, other_row,
-                              term.out + b * C * g.plane() + y * W, b_offset.data(), padded.data(),
-                              g);
-            }
-          }
-          normalise_output_rows(terms, count, g, b, y);
-        }
-      });
+  at::parallel_for(0, g.batch * H, row_grain(gradient_work(terms, count, g)),
+                   [&](int64_t begin, int64_t end) {
+                     WeightedRows<scalar_t> weighted(terms, count, g, W);
+                     std::vector<scalar_t> padded(kChannelBlock * g.padded_width(), scalar_t(0));
+                     for (int64_t row = begin; row < end; ++row) {
+                       const int64_t b = row / H, y = row % H;
+                       const int64_t row_offset = b * D * D * g.plane() + y * W;
+                       zero_output_rows(terms, count, g, b, y);
+                       weighted.set_first_rows(b, y);
+                       for (int64_t i = 0; i < D; ++i) {
+                         const int64_t y2 = y + g.row_shift(i);
+                         const bool inside = y2 >= 0 && y2 < H;
+                         weighted.set_second_rows(b, y2);
+                         weighted.weigh(grad, row_offset + i * D * g.plane(), 0);
+                         for (int64_t t = 0; t < count; ++t) {
+                           const auto& term = terms[t];
+                           const int64_t C = term.channels;
+                           const scalar_t* other_row =
+                               inside ? term.other + b * C * g.plane() + y2 * W : nullptr;
+                           accumulate_term(term, weighted.a.data() + t * D, other_row,
+                                           term.out + b * C * g.plane() + y * W, b_offset.data(),
+                                           padded.data(), g);
+                         }
+                       }
+                       normalise_output_rows(terms, count, g, b, y);
+                     }
+                   });
 }
 
 // grad_f2[b, c, y2, x2] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f1[b, c, y, x]
@@ -596,19 +606,12 @@ void correlation_grad_f2_kernel(const scalar_t* grad, const GradientTerm<scalar_
         for (int64_t row = begin; row < end; ++row) {
           const int64_t b = row / H, y2 = row % H;
           zero_output_rows(terms, count, g, b, y2);
-          for (int64_t t = 0; t < count; ++t) {
-            if (weighted.recomputed[t].active()) weighted.recomputed[t].set_second_row(b, y2);
-          }
+          weighted.set_second_rows(b, y2);
           for (int64_t i = 0; i < D; ++i) {
             const int64_t y = y2 - g.row_shift(i);
             if (y < 0 || y >= H) continue;
-            for (int64_t t = 0; t < count; ++t) {
-              if (weighted.recomputed[t].active()) weighted.recomputed[t].set_first_row(b, y);
-            }
-            const int64_t at = b * D * D * g.plane() + i * D * g.plane() + y * W;
-            weighted.weigh(
-                terms, count, g, R, [&](int64_t j) { return grad + at + j * g.plane(); },
-                [&](const scalar_t* weight, int64_t j) { return weight + at + j * g.plane(); });
+            weighted.set_first_rows(b, y);
+            weighted.weigh(grad, b * D * D * g.plane() + i * D * g.plane() + y * W, R);
             for (int64_t t = 0; t < count; ++t) {
               for (int64_t j = 0; j < D; ++j) a[t * D + j] = weighted.a[t * D + j] + offset[j];
             }
