@@ -413,6 +413,26 @@ def test_ablation_keeps_finished_runs_and_resumes_cut_off_ones(tmp_path, capsys)
     assert other_budget[0]["abs_rel"] != first[0]["abs_rel"]
 
 
+def test_ablation_trains_afresh_when_the_recipe_changed_outside_the_demo_settings(
+    tmp_path, capsys, monkeypatch
+):
+    """A kept result is reused only for the recipe it was trained with: a change to what
+    DemoSettings does not hold (here the flow stage's encoder rate scale) retrains the run and
+    its seed's depth stage is kept, since the depth stage's recipe did not change."""
+    from flowdepth.train import config
+
+    torch.set_num_threads(1)
+    run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY, **ONE_JOB)
+    capsys.readouterr()
+    monkeypatch.setitem(config.FLOW_STAGE_LR_SCALES, "encoder", 1.0)
+    run_ablation(tmp_path, variants=["I"], steps=1, seeds=1, sizes=TINY, **ONE_JOB)
+    printed = capsys.readouterr().out
+    assert "kept the result" not in printed and "== variant I seed 0" in printed
+    assert "kept the depth stage" in printed
+    key = json.loads((tmp_path / "run_I_seed0" / "result.json").read_text())["settings"]
+    assert key["recipe"]["stages"][1]["lr_scales"]["encoder"] == 1.0
+
+
 def test_ablation_report_only_writes_the_table_of_the_finished_runs(tmp_path, capsys):
     """--report-only trains nothing: the table holds the runs that have finished, each variant
     with the seeds it has, and says so; a folder without any finished run is an error."""

@@ -16,7 +16,7 @@ that differ. Runs go ``jobs`` at a time in worker processes.
 
 The full table takes hours on a CPU, so it can be built in pieces: each run keeps its result in
 ``run_<variant>_seed<seed>/result.json`` and a rerun into the same folder with the same settings
-reuses it; a run that was cut off resumes from its last checkpoint (every
+(:class:`DemoSettings` and the recipe around them, :func:`_recipe`) reuses it; a run that was cut off resumes from its last checkpoint (every
 ``CHECKPOINT_EVERY`` steps and at each stage's end), taking the steps it would have taken.
 E.g. ``--variants I,II`` today, ``--variants III,IV,V,VI`` tomorrow, then all variants once more
 to write the table from the kept results.
@@ -287,8 +287,28 @@ def _start_worker() -> None:
     set_progress(False)  # bars of runs side by side would overwrite each other
 
 
-def _settings_key(settings: DemoSettings, **extra: Any) -> dict[str, Any]:
-    return json.loads(json.dumps({**dataclasses.asdict(settings), **extra}))
+def _settings_key(settings: DemoSettings, stages: int = 3, **extra: Any) -> dict[str, Any]:
+    """What a kept result must have been trained with to be reused: ``settings`` and the
+    recipe of its first ``stages`` stages (:func:`_recipe`)."""
+    key = {**dataclasses.asdict(settings), **extra, "recipe": _recipe(settings, stages)}
+    return json.loads(json.dumps(key))
+
+
+# Training-config entries that say where a run writes and how it reports, not what it trains.
+_NOT_RECIPE = ("output_dir", "threads", "log_every", "logging", "checkpoint_every", "resume")
+
+
+def _recipe(settings: DemoSettings, stages: int) -> dict[str, Any]:
+    """The resolved training config of ``settings`` (model options, losses, optimiser, the
+    stages' rates and rate scales) without its paths and reporting: a change to the recipe
+    outside :class:`DemoSettings` (e.g. ``FLOW_STAGE_LR_SCALES``) must not reuse results
+    trained before it."""
+    config = train_config(settings, Path("raw"), Path("run"), threads=None)
+    recipe = dataclasses.replace(config, stages=config.stages[:stages]).to_dict()
+    for name in (*_NOT_RECIPE, "progress"):
+        recipe.pop(name)
+    recipe["data"].pop("root")
+    return recipe
 
 
 def _finished_depth_stage(
@@ -302,6 +322,7 @@ def _finished_depth_stage(
     stage_file = stage_dir / "depth_stage.pt"
     key = _settings_key(  # without the later stages' settings, which it does not depend on
         depth_settings,
+        stages=1,
         steps=settings.steps[:1],
         learning_rates=settings.learning_rates[:1],
     )
