@@ -183,7 +183,9 @@ def _add_ablation(sub: argparse._SubParsersAction) -> None:
         "ablation", help="train and evaluate variants I-VI with one budget (Table I)"
     )
     p.add_argument("--out", default="ablation_output")
-    p.add_argument("--quick", action="store_true", help="a few minutes instead of ~45")
+    p.add_argument(
+        "--quick", action="store_true", help="a few minutes instead of ~35 per seed on 2 cores"
+    )
     p.add_argument("--variants", default="I,II,III,IV,V,VI")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps per stage")
     p.add_argument(

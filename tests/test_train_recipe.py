@@ -48,9 +48,9 @@ def test_warmup_ramps_every_group_linearly_then_holds():
 
 
 def test_lr_scales_set_each_groups_rate():
-    """The flow stage's default scales: the encoder, depth decoder and pose net (trained in
-    stage 1) at 0.3 x lr, the new flow branch at 10 x lr; together exactly the stage's
-    trainable set. In stage 1 only the depth decoder is slowed."""
+    """The flow stage's default scales: the shared encoder and the new flow branch at 10 x lr,
+    the depth decoder and pose net (trained in stage 1) at 0.3 x lr; together exactly the
+    stage's trainable set. In stage 1 only the depth decoder is slowed."""
     model, pose = build("VI"), PoseNet()
     stages = TrainConfig().stages
     plan = plan_stage(1, stages[1], model)
@@ -59,11 +59,10 @@ def test_lr_scales_set_each_groups_rate():
     assert fast["lr"] == pytest.approx(10 * stages[1].lr)
     assert slow["lr"] == pytest.approx(0.3 * stages[1].lr)
     groups = model.parameter_groups()
-    assert {id(p) for p in fast["params"]} == {id(p) for p in groups["flow"]}
+    fast_ids = {id(p) for p in fast["params"]}
+    assert {id(p) for p in groups["flow"] + groups["encoder"]} == fast_ids
     slow_ids = {id(p) for p in slow["params"]}
-    assert {id(p) for p in groups["encoder"] + groups["depth"] + list(pose.parameters())} == (
-        slow_ids
-    )
+    assert {id(p) for p in groups["depth"] + list(pose.parameters())} == slow_ids
     grouped = [id(p) for p in fast["params"] + slow["params"]]
     assert sorted(grouped) == sorted(id(p) for p in trainable)
     first = plan_stage(0, stages[0], model)

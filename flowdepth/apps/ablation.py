@@ -16,8 +16,9 @@ that differ. Runs go ``jobs`` at a time in worker processes.
 
 The full table takes hours on a CPU, so it can be built in pieces: each run keeps its result in
 ``run_<variant>_seed<seed>/result.json`` and a rerun into the same folder with the same settings
-(:class:`DemoSettings` and the recipe around them, :func:`_recipe`) reuses it; a run that was cut off resumes from its last checkpoint (every
-``CHECKPOINT_EVERY`` steps and at each stage's end), taking the steps it would have taken.
+(:class:`DemoSettings` and the recipe around them, :func:`_recipe`) reuses it; a run that was
+cut off resumes from its last checkpoint (every ``CHECKPOINT_EVERY`` steps and at each stage's
+end), taking the steps it would have taken.
 E.g. ``--variants I,II`` today, ``--variants III,IV,V,VI`` tomorrow, then all variants once more
 to write the table from the kept results.
 """

@@ -120,11 +120,12 @@ class StageConfig:
 LR_SCALE_GROUPS = ("encoder", "depth", "flow", "f2d", "pose")
 # Stabilisers of training from scratch (docs/training.md): the depth decoder learns slower
 # than the encoder and pose net in stage 1 (its disparity otherwise saturates at "infinitely
-# far" before the pose net has learned the motion), and in stage 2 the parts stage 1
-# trained move slower than the new flow branch, which learns at 10x: at the paper's rate it
-# does not start reading its cost volumes within a few hundred steps.
+# far" before the pose net has learned the motion). In stage 2 the new flow branch learns at
+# 10x (at the paper's rate it does not start reading its cost volumes within a few hundred
+# steps) and so does the shared encoder, whose features the flow branch matches; the depth
+# decoder and pose net, trained in stage 1, move at 0.3x.
 DEPTH_STAGE_LR_SCALES = {"depth": 0.2}
-FLOW_STAGE_LR_SCALES = {"encoder": 0.3, "depth": 0.3, "pose": 0.3, "flow": 10.0}
+FLOW_STAGE_LR_SCALES = {"encoder": 10.0, "depth": 0.3, "pose": 0.3, "flow": 10.0}
 
 
 def paper_stages() -> list[StageConfig]:
