@@ -57,8 +57,8 @@ DESCRIPTIONS = {
 QUICK_STEPS = (20, 20, 10)
 # The demo's steps, so the demo's trained VI is one cell of the table. 6 variants x 3 seeds:
 # 3 depth stages of 150 steps, then 18 runs of 200 + 40 steps, 2 at a time on 1 thread each
-# at 64x192, batch 4: 102 min in all on a 2-core AVX-512 (Zen 5) EPYC VM (docs/ablation.md);
-# an AVX2-only EPYC VM takes about 2.3x as long.
+# at 64x192, batch 4: about 100 min in all on a 2-core AVX-512 (Zen 5) EPYC VM
+# (docs/ablation.md); an AVX2-only EPYC VM takes about 2.3x as long.
 FULL_STEPS = DemoSettings().steps
 CHECKPOINT_EVERY = 50
 # The network each seed's shared depth stage is trained in.
