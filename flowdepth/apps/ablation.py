@@ -296,7 +296,15 @@ def _settings_key(settings: DemoSettings, stages: int = 3, **extra: Any) -> dict
 
 
 # Training-config entries that say where a run writes and how it reports, not what it trains.
-_NOT_RECIPE = ("output_dir", "threads", "log_every", "logging", "checkpoint_every", "resume")
+_NOT_RECIPE = (
+    "output_dir",
+    "threads",
+    "log_every",
+    "logging",
+    "checkpoint_every",
+    "resume",
+    "progress",
+)
 
 
 def _recipe(settings: DemoSettings, stages: int) -> dict[str, Any]:
@@ -306,7 +314,7 @@ def _recipe(settings: DemoSettings, stages: int) -> dict[str, Any]:
     trained before it."""
     config = train_config(settings, Path("raw"), Path("run"), threads=None)
     recipe = dataclasses.replace(config, stages=config.stages[:stages]).to_dict()
-    for name in (*_NOT_RECIPE, "progress"):
+    for name in _NOT_RECIPE:
         recipe.pop(name)
     recipe["data"].pop("root")
     return recipe
