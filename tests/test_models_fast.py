@@ -174,6 +174,23 @@ def test_fast_predict_of_a_model_built_under_inference_mode():
         )
 
 
+@pytest.mark.parametrize("autocast", [False, True])
+def test_fast_predict_with_gradients_enabled_matches_the_plain_path_and_backpropagates(autocast):
+    """Outside no_grad the stacked sums must not be written in place into the split views of a
+    convolution's output (autograd refuses that); the result still equals the plain path."""
+    model = build("VI")
+    image_t, image_t1 = frames(2)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        fast = model.predict(image_t, image_t1, fast=True)
+        plain = model.predict(image_t, image_t1, fast=False)
+    for got, want in zip(fast.flow, plain.flow, strict=True):
+        assert relative_error(got, want.float()) < (0.02 if autocast else 1e-4)
+    fast.flow[-1].square().mean().backward()
+    # the EMA teacher that predicts in eval() holds no gradients; the shared encoder does
+    grads = [p.grad for p in model.encoder.parameters()]
+    assert all(g is not None for g in grads) and sum(g.abs().sum() for g in grads) > 0
+
+
 def test_stacked_forward_compiles_fullgraph_after_the_cache_is_filled():
     torch.manual_seed(0)
     estimator = DenseFlowEstimator(81 + 32 + 4, upsample=True).eval()

@@ -147,6 +147,14 @@ def _cached_stacked_weights(
     return entry[1]
 
 
+def _accumulate(total: torch.Tensor, piece: torch.Tensor) -> torch.Tensor:
+    """``total + piece``, in place into ``total`` (a split of a convolution's output, or a float32
+    sum) where autograd does not track it: autograd forbids in-place writes to split views."""
+    if total.requires_grad or piece.requires_grad:
+        return total + piece
+    return total.add_(piece)
+
+
 def stacked_dense_forward(
     estimator: DenseFlowEstimator,
     x0: torch.Tensor,
@@ -188,9 +196,11 @@ def stacked_dense_forward(
         pieces = torch.split(out, stacked.sizes[block], dim=1)
         for offset, k in enumerate(range(source_index + 1, layers)):
             piece = pieces[offset]
-            pending[k] = piece.to(sum_dtype) if pending[k] is None else pending[k].add_(piece)
+            pending[k] = (
+                piece.to(sum_dtype) if pending[k] is None else _accumulate(pending[k], piece)
+            )
         for i, piece in enumerate(pieces[layers - source_index - 1 :]):
-            finals[i] = piece.to(sum_dtype) if finals[i] is None else finals[i].add_(piece)
+            finals[i] = piece.to(sum_dtype) if finals[i] is None else _accumulate(finals[i], piece)
         if source_index + 1 < layers:
             k = source_index + 1
             source = F.leaky_relu(pending[k], LEAKY_SLOPE)
