@@ -9,7 +9,7 @@ and split. Why it pays on CPU: convolutions with 2 output channels run at a few 
 oneDNN (an 80x256 one costs as much as a 64-channel conv), the growing concatenations are never
 materialised, and wide convolutions run closest to peak. Multiply-adds are unchanged; only the
 summation order differs (float32 round-off; under bfloat16 autocast each piece is rounded to
-bfloat16 once and the pieces are summed in float32).
+bfloat16 once, the flow predictor's pieces are summed in float32 and the others in bfloat16).
 
 The ``ConvTranspose2d(k=4, s=2, p=1)`` feature upsampling is rewritten as a 3x3 convolution with
 4 sub-pixel phases per output channel followed by ``pixel_shuffle(2)`` (:func:`deconv_as_conv`).
@@ -187,20 +187,24 @@ def stacked_dense_forward(
     finals: list[torch.Tensor | None] = [None] * stacked.final_consumers
     pending: list[torch.Tensor | None] = [None] * layers
     source = x0
-    # Under autocast the partial sums are added in float32: bfloat16 sums made the flow
-    # predictor's output, a small difference of six large pieces, 6x less accurate than the
-    # plain path's single convolution. A model cast to bfloat16 (no autocast) keeps its dtype.
-    sum_dtype = torch.float32 if autocast_enabled_for(x0) else x0.dtype
+    # Under autocast the flow predictor's partial sums are added in float32: bfloat16 sums made
+    # its output, a small difference of six large pieces, 6x less accurate than the plain
+    # path's single convolution. Every other sum feeds a convolution, which rounds it to
+    # bfloat16 anyway, so it is added in place in the convolution's output dtype (float32 sums
+    # there cost ~10 % of a 320x1024 pair in casts and gave the flow no accuracy). A model cast
+    # to bfloat16 (no autocast) keeps its dtype throughout.
+    flow_sum_dtype = torch.float32 if autocast_enabled_for(x0) else x0.dtype
     for block, source_index in enumerate(range(-1, layers)):
         out = F.conv2d(source, stacked.weights[block], stacked.biases[block], padding=1)
         pieces = torch.split(out, stacked.sizes[block], dim=1)
         for offset, k in enumerate(range(source_index + 1, layers)):
             piece = pieces[offset]
-            pending[k] = (
-                piece.to(sum_dtype) if pending[k] is None else _accumulate(pending[k], piece)
-            )
+            pending[k] = piece if pending[k] is None else _accumulate(pending[k], piece)
         for i, piece in enumerate(pieces[layers - source_index - 1 :]):
-            finals[i] = piece.to(sum_dtype) if finals[i] is None else _accumulate(finals[i], piece)
+            if finals[i] is None:
+                finals[i] = piece.to(flow_sum_dtype) if i == 0 else piece
+            else:
+                finals[i] = _accumulate(finals[i], piece)
         if source_index + 1 < layers:
             k = source_index + 1
             source = F.leaky_relu(pending[k], LEAKY_SLOPE)
