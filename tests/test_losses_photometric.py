@@ -13,7 +13,7 @@ from flowdepth.losses import (
     second_order_flow_smoothness,
     ssim,
 )
-from flowdepth.losses.photometric import SSIM_C1
+from flowdepth.losses.photometric import SSIM_C1, SSIM_C2
 
 
 def constant(values, height=5, width=6, dtype=torch.float64):
@@ -43,6 +43,34 @@ def test_ssim_is_symmetric_bounded_and_matches_monodepth2_layout():
     torch.testing.assert_close(d, ssim(y, x))
     assert d.min() >= 0 and d.max() <= 1
     assert d.mean() > 0.05  # independent noise is dissimilar
+
+
+def ssim_by_average_pool(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """monodepth2's formulation, with ``avg_pool2d`` for the 3x3 statistics."""
+    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    denominator = (mu_x**2 + mu_y**2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return torch.clamp((1 - numerator / denominator) / 2, 0, 1)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("shape", [(2, 3, 2, 2), (1, 3, 7, 11), (3, 1, 16, 5)])
+def test_ssim_equals_the_average_pool_formulation_with_its_gradients(seed, shape):
+    generator = torch.Generator().manual_seed(seed)
+    x, y = (torch.rand(shape, generator=generator, dtype=torch.float64) for _ in range(2))
+    x = x.transpose(-1, -2).contiguous().transpose(-1, -2).requires_grad_()  # non-contiguous
+    y = y.requires_grad_()
+    got, want = ssim(x, y), ssim_by_average_pool(x, y)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    weights = torch.rand(got.shape, generator=generator, dtype=torch.float64)
+    grads = torch.autograd.grad((got * weights).sum(), (x, y))
+    expected = torch.autograd.grad((want * weights).sum(), (x, y))
+    for a, b in zip(grads, expected, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
 
 def test_photometric_error_weights_ssim_and_l1():

@@ -11,6 +11,15 @@ SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
 
+def _box_mean_3x3(x: torch.Tensor) -> torch.Tensor:
+    """``F.avg_pool2d(x, 3, 1)`` of ``x (B, C, H, W)`` -> ``(B, C, H - 2, W - 2)``, as two
+    separable 3-tap sums of shifted slices: the same values up to rounding, and forward +
+    backward of an SSIM 3x faster on CPU at the demo's 4x3x64x192 (torch's CPU average pool
+    visits each window on its own)."""
+    rows = x[..., :, :-2] + x[..., :, 1:-1] + x[..., :, 2:]
+    return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
+
+
 def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """SSIM dissimilarity map, exactly monodepth2's ``SSIM`` module.
 
@@ -28,11 +37,11 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"ssim needs H, W >= 2 for its reflection padding, got {tuple(x.shape)}")
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x = F.avg_pool2d(x, 3, 1)
-    mu_y = F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    mu_x = _box_mean_3x3(x)
+    mu_y = _box_mean_3x3(y)
+    sigma_x = _box_mean_3x3(x * x) - mu_x * mu_x
+    sigma_y = _box_mean_3x3(y * y) - mu_y * mu_y
+    sigma_xy = _box_mean_3x3(x * y) - mu_x * mu_y
     numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
     return torch.clamp((1 - numerator / denominator) / 2, 0, 1)
