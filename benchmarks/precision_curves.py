@@ -190,6 +190,7 @@ def print_report(runs: list[dict], summary: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as the demo trains
     torch.set_flush_denormal(True)
     steps = tuple(int(s) for s in args.steps.split(","))
     args.out.mkdir(parents=True, exist_ok=True)

@@ -68,6 +68,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _run_train(args: argparse.Namespace) -> None:
     from .train import main as train_main
 
+    _flush_denormals()
     train_main(args.rest)
 
 
@@ -95,8 +96,8 @@ def _add_device_option(p: argparse.ArgumentParser) -> None:
 
 
 def _flush_denormals() -> None:
-    """Denormal activations can make CPU convolutions 10-20x slower; inference does not need
-    them, and the command owns its process."""
+    """Denormal activations can make CPU convolutions 10-20x slower; neither training nor
+    inference needs them, and the command owns its process."""
     import torch
 
     torch.set_flush_denormal(True)
