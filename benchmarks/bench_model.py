@@ -331,6 +331,21 @@ def test_quick_network_script_runs(capsys):
     assert "| VI sequence |" in printed and "| I plain |" in printed
 
 
+def test_profile_inference_script_runs(capsys):
+    """``profile_inference.py`` profiles a pair in both precisions and prints the families."""
+    import profile_inference
+
+    threads = torch.get_num_threads()
+    try:
+        argv = ["--size", "64x128", "--frames", "2", "--threads", "1"]
+        assert profile_inference.main(argv) == 0
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
+    printed = capsys.readouterr().out
+    assert "float32:" in printed and "bfloat16:" in printed and "conv forward" in printed
+
+
 def test_report_model_renders_every_table(tmp_path):
     """``report_model.py`` turns this file's JSON rows into the README tables."""
     import json

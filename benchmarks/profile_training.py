@@ -1,15 +1,16 @@
-"""Where a demo-sized training step spends its time, per stage and op family.
+"""Where a training step spends its time, per stage and op family.
 
     python benchmarks/profile_training.py [--variant VI] [--precision float32] [--threads 2]
-        [--steps 3] [--data DIR]
+        [--steps 3] [--size 64x192] [--data DIR]
 
-Renders (or reuses) synthetic data of the demo's size, builds a trainer at the demo's size
-(64x192, batch 4, the default losses and stages), and for each of the three stages runs ``--steps`` unprofiled steps, then ``--steps`` steps under
-``torch.profiler``. Prints seconds per step (unprofiled and profiled), each op family's share of
-the profiled CPU time (convolution forward and backward, pooling, the custom ops, copies and
-concatenations, the optimiser, data loading, the rest), the forward convolutions' GFLOP per
-step and rate, and the same run's sgemm rate, so the distance to the machine's limit shows.
-Run it on an idle machine: the shares are of CPU time, the rates of wall time.
+Renders (or reuses) synthetic data of the demo's size, builds a trainer at ``--size`` (the
+demo's 64x192 unless given; other sizes resize the demo's frames), batch 4, the default losses
+and stages, and for each of the three stages runs ``--steps`` unprofiled steps, then ``--steps``
+steps under ``torch.profiler``. Prints seconds per step (unprofiled and profiled), each op
+family's share of the profiled CPU time (``machine.OP_FAMILIES``), the forward convolutions'
+GFLOP per step and rate, and the same run's float32 and bfloat16 matrix-product rates, so the
+distance to the machine's limit shows. Denormals are flushed, as the demo trains. Run it on an
+idle machine: the shares are of CPU time, the rates of wall time.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import torch
 from learning_curve import prepare_data
-from machine import cpu_model
+from machine import convolution_flops, cpu_model, matmul_gflops, op_family
 from torch.profiler import ProfilerActivity, profile
 
 from flowdepth.train.config import load_config
@@ -33,16 +34,6 @@ from flowdepth.train.trainer import Trainer
 # The demo's data and size.
 DEMO_DATA = synthetic_config(DemoSettings())
 
-FAMILIES = [
-    ("conv backward", ("convolution_backward",)),
-    ("conv forward", ("mkldnn_convolution", "_convolution", "conv2d")),
-    ("custom ops", ("flowdepth_ops",)),
-    ("pooling", ("pool",)),
-    ("copy / cat", ("aten::copy_", "aten::cat", "aten::clone", "contiguous")),
-    ("optimiser", ("adam", "_foreach")),
-    ("data loading", ("dataloader",)),
-]
-
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -50,6 +41,11 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--precision", default="float32", choices=("float32", "bfloat16"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3, help="profiled steps per stage")
+    parser.add_argument(
+        "--size",
+        default=f"{DEMO_DATA.height}x{DEMO_DATA.width}",
+        help="HxW to train at (the demo's frames are resized to it)",
+    )
     parser.add_argument(
         "--data",
         type=Path,
@@ -59,27 +55,11 @@ def parse_args() -> argparse.Namespace:
     return parser.parse_args()
 
 
-def family(name: str) -> str:
-    lowered = name.lower()
-    for label, needles in FAMILIES:
-        if any(needle in lowered for needle in needles):
-            return label
-    return "other"
-
-
-def sgemm_gflops() -> float:
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    for _ in range(2):
-        a @ b
-    start = time.perf_counter()
-    for _ in range(5):
-        a @ b
-    return 2 * 2048**3 * 5 / (time.perf_counter() - start) / 1e9
-
-
 def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as the demo trains
+    height, width = (int(v) for v in args.size.lower().split("x"))
     work = Path(tempfile.mkdtemp(prefix="profile_training_"))
     data = args.data or work / "data"
     if not data.is_dir() or not any(data.iterdir()):
@@ -88,8 +68,8 @@ def main() -> None:
     overrides = [
         f"variant={args.variant}",
         f"data.root={json.dumps(str(raw))}",
-        f"data.height={DEMO_DATA.height}",
-        f"data.width={DEMO_DATA.width}",
+        f"data.height={height}",
+        f"data.width={width}",
         "data.generate_if_missing=false",
         "batch_size=4",
         f"threads={args.threads}",
@@ -100,7 +80,10 @@ def main() -> None:
     ]
     config = load_config(None, overrides)
     trainer = Trainer(config)
-    print(f"{cpu_model()}, {args.threads} threads, torch {torch.__version__}, {args.precision}")
+    print(
+        f"{cpu_model()}, {args.threads} threads, torch {torch.__version__}, {args.precision}, "
+        f"{height}x{width}"
+    )
     for stage in config.stages:
         started = time.perf_counter()
         trainer.fit(stop_after_steps=args.steps)
@@ -110,10 +93,10 @@ def main() -> None:
             trainer.fit(stop_after_steps=args.steps)
             profiled = (time.perf_counter() - started) / args.steps
         shares: collections.Counter[str] = collections.Counter()
-        flops = forward_conv_us = 0.0
+        forward_conv_us = 0.0
+        flops = convolution_flops(profiler)
         for event in profiler.key_averages():
-            shares[family(event.key)] += event.self_cpu_time_total
-            flops += event.flops or 0
+            shares[op_family(event.key)] += event.self_cpu_time_total
             if event.key == "aten::mkldnn_convolution":
                 forward_conv_us += event.self_cpu_time_total
         total = sum(shares.values())
@@ -125,7 +108,10 @@ def main() -> None:
             print(
                 f"  forward convolutions: {flops / 1e9 / args.steps:.1f} GFLOP/step, {rate:.0f} GFLOP/s"
             )
-    print(f"\nsgemm 2048^3: {sgemm_gflops():.0f} GFLOP/s")
+    print(
+        f"\nmatrix product 2048^3: {matmul_gflops(torch.float32):.0f} GFLOP/s float32, "
+        f"{matmul_gflops(torch.bfloat16):.0f} GFLOP/s bfloat16"
+    )
 
 
 if __name__ == "__main__":
