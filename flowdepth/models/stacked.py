@@ -191,7 +191,7 @@ def stacked_dense_forward(
     # its output, a small difference of six large pieces, 6x less accurate than the plain
     # path's single convolution. Every other sum feeds a convolution, which rounds it to
     # bfloat16 anyway, so it is added in place in the convolution's output dtype (float32 sums
-    # there cost ~10 % of a 320x1024 pair in casts and gave the flow no accuracy). A model cast
+    # there cost ~28 ms of a 320x1024 pair in casts and gave the flow no accuracy). A model cast
     # to bfloat16 (no autocast) keeps its dtype throughout.
     flow_sum_dtype = torch.float32 if autocast_enabled_for(x0) else x0.dtype
     for block, source_index in enumerate(range(-1, layers)):
