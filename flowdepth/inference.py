@@ -52,8 +52,9 @@ PRECISIONS = ("float32", "bfloat16")
 
 @contextlib.contextmanager
 def inference_precision(precision: str, device: torch.device) -> Iterator[None]:
-    """No gradients; with ``"bfloat16"`` also ``torch.autocast`` (bfloat16 convolutions, float32
-    flows, cost volumes and warps; fast on CPUs with AMX or AVX-512 BF16)."""
+    """No gradients; with ``"bfloat16"`` also ``torch.autocast`` (bfloat16 convolutions, cost
+    volumes and warps on bfloat16 features with float32 sums, float32 flows; fast on CPUs with
+    AMX or AVX-512 BF16)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision == "float32":

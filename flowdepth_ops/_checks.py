@@ -36,6 +36,10 @@ def check_like(tensor: torch.Tensor, name: str, ref: torch.Tensor, ref_name: str
         raise TypeError(
             f"{name} must have the dtype of {ref_name} ({ref.dtype}), got {tensor.dtype}"
         )
+    check_same_device(tensor, name, ref, ref_name)
+
+
+def check_same_device(tensor: torch.Tensor, name: str, ref: torch.Tensor, ref_name: str) -> None:
     if tensor.device != ref.device:
         raise ValueError(
             f"{name} must be on the device of {ref_name} ({ref.device}), got {tensor.device}"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _dispatch, _extension, reference
-from ._autocast import float32_under_autocast
+from ._autocast import autocast_policy
 from ._autograd import check_fake_4d, fake_like, register_autograd
 
 
@@ -20,7 +20,7 @@ def check_correlation_args(
     _checks.check_int(dilation_patch, "dilation_patch", minimum=1)
 
 
-@float32_under_autocast
+@autocast_policy()
 def correlation(
     f1: torch.Tensor, f2: torch.Tensor, max_displacement: int = 4, dilation_patch: int = 1
 ) -> torch.Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _dispatch, _extension, reference
-from ._autocast import float32_under_autocast
+from ._autocast import autocast_policy
 from ._autograd import check_fake_4d, fake_like, register_autograd
 from .correlation import check_correlation_args
 
@@ -18,7 +18,7 @@ def check_dual_head_args(features: torch.Tensor, masks: torch.Tensor, names=("fe
     _checks.check_batch_and_space(masks, masks_name, features, features_name)
 
 
-@float32_under_autocast
+@autocast_policy()
 def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
     """Masked dual-head product Ψ = M ⊗ Φ (paper Eq. 2), head-major channels.
 
@@ -41,7 +41,7 @@ def dual_head_product(features: torch.Tensor, masks: torch.Tensor) -> torch.Tens
     return impl(features, masks)
 
 
-@float32_under_autocast
+@autocast_policy()
 def dual_head_correlation(
     f1: torch.Tensor,
     m1: torch.Tensor,
@@ -61,7 +61,8 @@ def dual_head_correlation(
         max_displacement, dilation_patch: as in :func:`flowdepth_ops.correlation`.
 
     Returns:
-        (B, D*D, H, W), D = 2*max_displacement + 1.
+        (B, D*D, H, W), D = 2*max_displacement + 1, dtype of ``f1``. On the C++ backend
+        bfloat16 inputs are summed in float32 and only the result is rounded to bfloat16.
     """
     check_dual_head_args(f1, m1, ("f1", "m1"))
     check_dual_head_args(f2, m2, ("f2", "m2"))
@@ -76,8 +77,13 @@ def _dual_head_product_cpp(features: torch.Tensor, masks: torch.Tensor) -> torch
 
 
 def _dual_head_correlation_cpp(f1, m1, f2, m2, max_displacement=4, dilation_patch=1):
-    # The backward needs correlation(f1, f2); keep it only when a gradient can be asked for.
-    keep = torch.is_grad_enabled() and any(t.requires_grad for t in (f1, m1, f2, m2))
+    # The backward needs correlation(f1, f2); keep it only when a gradient can be asked for
+    # (and not in bfloat16: that backward recomputes it in float32).
+    keep = (
+        f1.dtype != torch.bfloat16
+        and torch.is_grad_enabled()
+        and any(t.requires_grad for t in (f1, m1, f2, m2))
+    )
     out, _ = torch.ops.flowdepth_ops.dual_head_correlation_forward(
         f1, m1, f2, m2, max_displacement, dilation_patch, keep
     )
@@ -101,9 +107,12 @@ def _register_cpp_op() -> None:
 
     register_autograd("flowdepth_ops::dual_head_product_forward", backward, num_tensors=2)
     _register_fused_correlation()
-    _dispatch.CPP.register("dual_head_product", _dual_head_product_cpp, _dispatch.CPP_DTYPES)
     _dispatch.CPP.register(
-        "dual_head_correlation", _dual_head_correlation_cpp, _dispatch.CPP_DTYPES
+        "dual_head_product", _dual_head_product_cpp, _dispatch.CPP_DTYPES | {torch.bfloat16}
+    )
+    # bfloat16 inputs are summed in float32 (correlation_kernels.inc)
+    _dispatch.CPP.register(
+        "dual_head_correlation", _dual_head_correlation_cpp, _dispatch.CPP_DTYPES | {torch.bfloat16}
     )
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _dispatch, _extension, reference
-from ._autocast import float32_under_autocast
+from ._autocast import LOW_PRECISION, autocast_policy
 from ._autograd import check_fake_4d, register_autograd
 from .correlation import _correlation_cpp, check_correlation_args
 
@@ -18,10 +18,24 @@ def check_flow(flow: torch.Tensor) -> None:
         raise ValueError(f"flow must have 2 channels (u, v), got shape {tuple(flow.shape)}")
 
 
+def sampled_at_float32_points(x: torch.Tensor, flow: torch.Tensor) -> bool:
+    """A float16 / bfloat16 ``x`` with a float32 ``flow``: the one mix of dtypes the warps take."""
+    return x.dtype in LOW_PRECISION and flow.dtype == torch.float32
+
+
+def mixed_on_another_backend(op: str, impl, x: torch.Tensor, flow: torch.Tensor) -> bool:
+    """A low-precision ``x`` with a float32 flow, on a backend other than C++: it runs on float32
+    copies and rounds the result once, which is what the C++ kernels do in one pass."""
+    return sampled_at_float32_points(x, flow) and impl is not _dispatch.CPP.implementation(op)
+
+
 def check_warp_args(x: torch.Tensor, flow: torch.Tensor, padding_mode: str) -> None:
     _checks.check_tensor(x, "x")
     check_flow(flow)
-    _checks.check_like(flow, "flow", x, "x")
+    if sampled_at_float32_points(x, flow):
+        _checks.check_same_device(flow, "flow", x, "x")
+    else:
+        _checks.check_like(flow, "flow", x, "x")
     _checks.check_batch_and_space(flow, "flow", x, "x")
     if not isinstance(padding_mode, str):
         raise TypeError(f"padding_mode must be a str, got {type(padding_mode).__name__}")
@@ -29,7 +43,7 @@ def check_warp_args(x: torch.Tensor, flow: torch.Tensor, padding_mode: str) -> N
         raise ValueError(f"padding_mode must be one of {PADDING_MODES}, got {padding_mode!r}")
 
 
-@float32_under_autocast
+@autocast_policy(flows=("flow",))
 def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zeros") -> torch.Tensor:
     """Bilinear backward warp: ``out[b, c, y, x] = x[b, c](x + u, y + v)``.
 
@@ -41,7 +55,10 @@ def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zero
     Args:
         x: (B, C, H, W) float image or features to sample.
         flow: (B, 2, H, W) displacement in pixels, channel 0 = u (along W), 1 = v (along H);
-            same dtype and device as ``x``.
+            same dtype and device as ``x``, or float32 for a float16 / bfloat16 ``x``: then
+            the sample points, weights and sums are float32 and each output is rounded once
+            (a 100-pixel flow in bfloat16 is rounded to 0.5 px). On the C++ backend a
+            bfloat16 ``x`` is always sampled so, also with a bfloat16 flow.
         padding_mode: ``"zeros"`` (outside pixels are 0) or ``"border"`` (clamped into the image).
 
     Returns:
@@ -56,10 +73,12 @@ def backward_warp(x: torch.Tensor, flow: torch.Tensor, padding_mode: str = "zero
     """
     check_warp_args(x, flow, padding_mode)
     impl = _dispatch.select("backward_warp", x, flow)
+    if mixed_on_another_backend("backward_warp", impl, x, flow):
+        return impl(x.float(), flow, padding_mode).to(x.dtype)
     return impl(x, flow, padding_mode)
 
 
-@float32_under_autocast
+@autocast_policy(flows=("flow",))
 def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:
     """Validity of each backward-warp sample (what PWC-Net multiplies warped features by).
 
@@ -75,7 +94,7 @@ def backward_warp_mask(flow: torch.Tensor) -> torch.Tensor:
     return impl(flow)
 
 
-@float32_under_autocast
+@autocast_policy(flows=("flow",))
 def warp_correlation(
     f1: torch.Tensor,
     f2: torch.Tensor,
@@ -88,7 +107,8 @@ def warp_correlation(
     Composed from the two ops for now (the warped f2 is materialised).
 
     Args:
-        f1, f2: (B, C, H, W) float features; flow: (B, 2, H, W) in pixels; one dtype and device.
+        f1, f2: (B, C, H, W) float features; flow: (B, 2, H, W) in pixels; one dtype and device
+            (or a float32 flow with float16 / bfloat16 features, as in :func:`backward_warp`).
         max_displacement, dilation_patch: as in :func:`flowdepth_ops.correlation`.
 
     Returns:
@@ -97,6 +117,8 @@ def warp_correlation(
     check_correlation_args(f1, f2, max_displacement, dilation_patch)
     check_warp_args(f2, flow, "zeros")
     impl = _dispatch.select("warp_correlation", f1, f2, flow)
+    if mixed_on_another_backend("warp_correlation", impl, f2, flow):
+        return impl(f1.float(), f2.float(), flow, max_displacement, dilation_patch).to(f1.dtype)
     return impl(f1, f2, flow, max_displacement, dilation_patch)
 
 
@@ -138,9 +160,14 @@ def _register_cpp_op() -> None:
         return torch.ops.flowdepth_ops.backward_warp_backward(grad, *tensors, *args, list(needs))
 
     register_autograd("flowdepth_ops::backward_warp_forward", backward, num_tensors=2)
-    _dispatch.CPP.register("backward_warp", _backward_warp_cpp, _dispatch.CPP_DTYPES)
+    # bfloat16 images are sampled at float32 points (backward_warp.cpp)
+    _dispatch.CPP.register(
+        "backward_warp", _backward_warp_cpp, _dispatch.CPP_DTYPES | {torch.bfloat16}
+    )
     _dispatch.CPP.register("backward_warp_mask", _backward_warp_mask_cpp, _dispatch.CPP_DTYPES)
-    _dispatch.CPP.register("warp_correlation", _warp_correlation_cpp, _dispatch.CPP_DTYPES)
+    _dispatch.CPP.register(
+        "warp_correlation", _warp_correlation_cpp, _dispatch.CPP_DTYPES | {torch.bfloat16}
+    )
 
 
 _dispatch.REFERENCE.register("backward_warp", reference.backward_warp)

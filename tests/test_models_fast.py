@@ -209,7 +209,8 @@ def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:
 
 @pytest.mark.parametrize("variant", ["I", "VI"])
 def test_predict_under_bfloat16_autocast_stays_close_to_float32(variant):
-    """bfloat16 convolutions (AMX on recent Xeons), float32 flows, cost volumes and warps."""
+    """bfloat16 convolutions (AMX on recent Xeons), float32 flows; at inference the cost
+    volumes and warps take bfloat16 features with float32 sums."""
     model = build(variant)
     sequence = frames(3)
     with torch.inference_mode():

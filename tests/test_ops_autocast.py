@@ -1,4 +1,5 @@
-"""Every public op under ``torch.autocast``: float32 compute, whatever the input precisions."""
+"""Every public op under ``torch.autocast``: float32 compute where a gradient can be asked for,
+bfloat16 features (float32 sums, float32 flows) at CPU inference on the C++ backend."""
 
 from __future__ import annotations
 
@@ -91,14 +92,95 @@ def test_mixed_dtypes_outside_autocast_still_raise():
         flowdepth_ops.correlation(f1, f2, 1)
 
 
-def test_autocast_region_compiles_fullgraph():
+@pytest.mark.parametrize("trained", [True, False], ids=["with_grad", "inference"])
+def test_autocast_region_compiles_fullgraph(trained):
     def run(f1, f2, flow):
         with torch.autocast("cpu", dtype=LOW):
             warped = flowdepth_ops.backward_warp(f2, flow)
             return flowdepth_ops.correlation(f1.bfloat16(), warped, 1)
 
-    inputs = [t.detach() for t in op_inputs(seed=3, dtypes=MIXED)[:3]]
+    inputs = [t.detach().requires_grad_(trained) for t in op_inputs(seed=3, dtypes=MIXED)[:3]]
     expected = run(*inputs)
     got = torch.compile(run, fullgraph=True, backend="aot_eager")(*inputs)
-    assert got.dtype == torch.float32
+    want = torch.float32 if trained or not CPP_BUILT else LOW
+    assert got.dtype == expected.dtype == want
     torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-6)
+
+
+# The argument names of OPS' lambdas that hold flows: they stay float32 at inference.
+FLOW_ARGUMENTS = {"flow"}
+
+
+@pytest.mark.parametrize("name", list(OPS))
+def test_inference_under_autocast_runs_the_bfloat16_kernels(name):
+    """At CPU inference (no gradient can be asked for) features go to bfloat16 and flows to
+    float32, and the ops run exactly as called outside autocast with those dtypes."""
+    if not CPP_BUILT:
+        pytest.skip("flowdepth_ops._C is not built")
+    op = OPS[name]
+    inputs = [t.detach() for t in op_inputs(seed=len(name) + 11, dtypes=MIXED)]
+    names = ("f1", "f2", "flow", "m1", "m2")
+    with torch.autocast("cpu", dtype=LOW):
+        with torch.no_grad():
+            out = op(*inputs)
+        out_unrecorded = op(*inputs)  # nothing requires grad: inference too
+    cast = [
+        t.float() if n in FLOW_ARGUMENTS else t.to(LOW) for n, t in zip(names, inputs, strict=True)
+    ]
+    expected = op(*cast)
+    if name == "spatial_correlation_sample":
+        # the drop-in keeps autocast's float32 policy: its users compare against the package
+        expected = op(*[t.float() for t in inputs])
+    elif name == "backward_warp_mask":
+        assert out.dtype == torch.float32  # a function of the flow alone
+    else:
+        assert out.dtype == LOW
+    torch.testing.assert_close(out, expected, rtol=0, atol=0)
+    torch.testing.assert_close(out_unrecorded, expected, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", list(OPS))
+def test_inference_under_autocast_stays_close_to_float32(name):
+    """The bfloat16 kernels sum in float32 and round each output once: within bfloat16's
+    rounding of the inputs and the output of the float32 result."""
+    op = OPS[name]
+    inputs = [t.detach() for t in op_inputs(seed=len(name) + 23, dtypes=MIXED, shape=(2, 7, 9, 13))]
+    with torch.no_grad(), torch.autocast("cpu", dtype=LOW):
+        out = op(*inputs)
+    expected = op(*[t.float() for t in inputs])
+    scale = expected.abs().max().clamp_min(1e-6)
+    assert ((out.float() - expected).abs().max() / scale).item() < 0.03
+
+
+def test_inference_policy_leaves_forced_reference_and_float16_in_float32():
+    inputs = [t.detach() for t in op_inputs(seed=5, dtypes=MIXED)]
+    with torch.no_grad():
+        with use_backend("reference"), torch.autocast("cpu", dtype=LOW):
+            assert OPS["correlation"](*inputs).dtype == torch.float32
+        with torch.autocast("cpu", dtype=torch.float16):
+            assert OPS["correlation"](*inputs).dtype == torch.float32
+
+
+@pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+def test_bfloat16_inference_gradients_flow_where_asked():
+    """Outside the policy (gradients wanted) the same bfloat16 C++ kernels still have a
+    backward: the float32 kernels on float32 copies, rounded to the inputs' dtypes."""
+    for name in ("backward_warp", "dual_head_correlation", "dual_head_product", "correlation"):
+        inputs = [t.detach() for t in op_inputs(seed=len(name), dtypes=MIXED)]
+        names = ("f1", "f2", "flow", "m1", "m2")
+        low = [
+            (t.float() if n in FLOW_ARGUMENTS else t.to(LOW)).requires_grad_(True)
+            for n, t in zip(names, inputs, strict=True)
+        ]
+        high = [t.detach().float().requires_grad_(True) for t in low]
+        out, want = OPS[name](*low), OPS[name](*high)
+        weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
+        grads = torch.autograd.grad((out.float() * weights).sum(), low, allow_unused=True)
+        expected = torch.autograd.grad((want * weights).sum(), high, allow_unused=True)
+        for tensor, grad, grad_want in zip(low, grads, expected, strict=True):
+            if grad is None:
+                assert grad_want is None or not grad_want.any()
+                continue
+            assert grad.dtype == tensor.dtype
+            scale = grad_want.abs().max().clamp_min(1e-6)
+            assert ((grad.float() - grad_want).abs().max() / scale).item() < 0.05, name

@@ -104,27 +104,36 @@ def test_unknown_backend_name_is_rejected(monkeypatch):
 def test_forced_cpp_rejects_half_precision_with_type_error():
     with use_backend("cpp"), pytest.raises(TypeError, match="float16"):
         flowdepth_ops.correlation(make((1, 2, 3, 3)).half(), make((1, 2, 3, 3)).half(), 1)
-    with use_backend("cpp"), pytest.raises(TypeError, match="bfloat16"):
-        flowdepth_ops.backward_warp(make((1, 2, 3, 3)).bfloat16(), make((1, 2, 3, 3)).bfloat16())
+    with use_backend("cpp"), pytest.raises(TypeError, match="float16"):
+        flowdepth_ops.backward_warp(make((1, 2, 3, 3)).half(), make((1, 2, 3, 3)).half())
+
+
+BFLOAT16_CPP_OPS = (
+    "correlation",
+    "dual_head_correlation",
+    "dual_head_product",
+    "backward_warp",
+    "warp_correlation",
+)
 
 
 @needs_cpp
-def test_auto_dispatch_runs_bfloat16_correlation_on_cpp():
-    assert torch.bfloat16 in _dispatch.CPP.dtypes_for("correlation")
-    assert torch.bfloat16 not in _dispatch.CPP.dtypes_for("backward_warp")
-    f1, f2 = make((1, 4, 5, 6)).bfloat16(), make((1, 4, 5, 6), seed=1).bfloat16()
-    assert _dispatch.select("correlation", f1, f2) is _dispatch.CPP.implementation("correlation")
+@pytest.mark.parametrize("op", BFLOAT16_CPP_OPS)
+def test_auto_dispatch_runs_bfloat16_on_cpp(op):
+    assert torch.bfloat16 in _dispatch.CPP.dtypes_for(op)
+    tensors = (make((1, 4, 5, 6)).bfloat16(), make((1, 4, 5, 6), seed=1).bfloat16())
+    assert _dispatch.select(op, *tensors) is _dispatch.CPP.implementation(op)
 
 
-def test_auto_dispatch_falls_back_to_reference_for_bfloat16_warp():
-    x, flow = make((1, 4, 5, 6)).bfloat16(), make((1, 2, 5, 6), seed=1).bfloat16()
+def test_auto_dispatch_falls_back_to_reference_for_half_precision_warp():
+    x, flow = make((1, 4, 5, 6)).half(), make((1, 2, 5, 6), seed=1).half()
     assert _dispatch.select("backward_warp", x, flow) is reference.backward_warp
     with torch.profiler.profile() as profile:
         out = flowdepth_ops.backward_warp(x, flow)
     names = {event.name for event in profile.events()}
     assert "aten::grid_sampler_2d" in names  # the reference's kernel ran ...
     assert not any(name.startswith("flowdepth_ops::") for name in names)  # ... and no C++ op
-    assert out.dtype == torch.bfloat16
+    assert out.dtype == torch.float16
     torch.testing.assert_close(out, reference.backward_warp(x, flow))
 
 
@@ -222,6 +231,25 @@ def test_opcheck_backward_ops(layout):
         torch.library.opcheck(
             ops.dual_head_correlation_backward, (grad, f1, masks, f2, masks2, feature_cost, 2, 1)
         )
+
+
+@needs_cpp
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_opcheck_bfloat16_ops(layout):
+    """The bfloat16 kernels, a float32 flow beside bfloat16 features included."""
+    low = dict(dtype=torch.bfloat16, layout=layout, requires_grad=True)
+    f1, f2 = make((2, 3, 5, 6), **low), make((2, 3, 5, 6), seed=1, **low)
+    m1, m2 = make_masks((2, 2, 5, 6), seed=2, **low), make_masks((2, 2, 5, 6), seed=3, **low)
+    flow = make((2, 2, 5, 6), seed=4, scale=2.0, layout=layout, requires_grad=True)
+    ops = torch.ops.flowdepth_ops
+    torch.library.opcheck(ops.backward_warp_forward, (f1, flow, "zeros"))
+    torch.library.opcheck(ops.backward_warp_forward, (f1, flow.bfloat16(), "border"))
+    torch.library.opcheck(ops.dual_head_product_forward, (f1, m1))
+    torch.library.opcheck(ops.dual_head_correlation_forward, (f1, m1, f2, m2, 2, 1, False))
+    torch.library.opcheck(
+        ops.backward_warp_backward,
+        (make((2, 3, 5, 6), seed=5).bfloat16(), f1, flow, "zeros", [True, True]),
+    )
 
 
 def all_ops(f1, f2, flow, m1, m2):

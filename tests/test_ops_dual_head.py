@@ -164,3 +164,51 @@ def test_cpp_dual_head_backward_equals_weighted_correlation_backward(
         torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="feature_cost must be empty or have shape"):
         ops.dual_head_correlation_backward(grad, f1, m1, f2, m2, feature_cost[:, :3], 2, 1)
+
+
+BFLOAT16_TOLERANCE = {"rtol": 8e-3, "atol": 1e-3}  # one bfloat16 rounding of a float32 sum
+
+
+@pytest.mark.parametrize(
+    "channels, heads, layout, max_displacement",
+    [
+        (3, 2, "contiguous", 1),
+        (32, 2, "channels_last", 4),
+        (196, 1, "strided", 2),
+        (5, 3, "contiguous", 2),
+    ],
+)
+def test_cpp_bfloat16_dual_head_ops_match_float32_reference(
+    channels, heads, layout, max_displacement
+):
+    """bfloat16 features and masks on the C++ backend: float32 sums rounded once, forward and
+    gradients (of the inputs' dtype). The reference computes in bfloat16 itself, with bfloat16
+    running sums, and is no oracle for that."""
+    if not CPP_BUILT:
+        pytest.skip("flowdepth_ops._C is not built")
+    low = dict(layout=layout, requires_grad=True, dtype=torch.bfloat16)
+    f1, f2 = (
+        make((2, channels, 6, 11), seed=channels, **low),
+        make((2, channels, 6, 11), seed=1, **low),
+    )
+    m1 = make_masks((2, heads, 6, 11), seed=2, **low)
+    m2 = make_masks((2, heads, 6, 11), seed=3, **low)
+    inputs = (f1, m1, f2, m2)
+    with use_backend("cpp"):
+        cost = flowdepth_ops.dual_head_correlation(*inputs, max_displacement)
+        product = flowdepth_ops.dual_head_product(f1, m1)
+    wide = [t.detach().float().requires_grad_(True) for t in inputs]
+    want_cost = reference.dual_head_correlation(*wide, max_displacement)
+    want_product = reference.dual_head_product(wide[0], wide[1])
+    assert cost.dtype == product.dtype == torch.bfloat16
+    torch.testing.assert_close(product.float(), want_product, rtol=2**-8, atol=0)
+    scale = want_cost.abs().max()
+    torch.testing.assert_close(cost.float() / scale, want_cost / scale, **BFLOAT16_TOLERANCE)
+    weight = make(cost.shape, seed=9).bfloat16()
+    grads = torch.autograd.grad(cost, inputs, weight)
+    wants = torch.autograd.grad(want_cost, wide, weight.float())
+    for grad, want in zip(grads, wants, strict=True):
+        assert grad.dtype == torch.bfloat16
+        torch.testing.assert_close(
+            grad.float() / want.abs().max(), want / want.abs().max(), **BFLOAT16_TOLERANCE
+        )

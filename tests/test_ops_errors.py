@@ -145,10 +145,20 @@ CPP_CASES = {
         "TypeError",
         "f1 must be float32 or float64",
     ),
-    "bfloat16 x": (
-        "ops.backward_warp_forward(t(1, 2, 3, 4).bfloat16(), t(1, 2, 3, 4).bfloat16(), 'zeros')",
+    "half x": (
+        "ops.backward_warp_forward(t(1, 2, 3, 4).half(), t(1, 2, 3, 4).half(), 'zeros')",
         "TypeError",
-        "x must be float32 or float64",
+        "x must be float32 or float64 or bfloat16",
+    ),
+    "float64 flow, bfloat16 x": (
+        "ops.backward_warp_forward(t(1, 2, 3, 4).bfloat16(), t(1, 2, 3, 4).double(), 'zeros')",
+        "TypeError",
+        "flow must have the dtype of x",
+    ),
+    "half masks": (
+        "ops.dual_head_product_forward(t(1, 2, 3, 4).half(), t(1, 2, 3, 4).half())",
+        "TypeError",
+        "features must be float32 or float64 or bfloat16",
     ),
     "3-D f1": (
         "ops.correlation_forward(t(2, 3, 4), t(2, 3, 4), 1, 1)",

@@ -244,8 +244,9 @@ def test_every_warp_kernel_build_matches_reference(isa):
     """FLOWDEPTH_OPS_CPU_ISA caps the backward-warp kernel build (portable / AVX2 / AVX-512)
     as it does the correlation's: each matches the reference in float32 and float64, zeros and
     border padding, at odd widths with flows that leave the image, for the forward and each
-    half of the backward; the extension reports the build that ran (the requested one, or the
-    widest this CPU has)."""
+    half of the backward, and a bfloat16 image at float32 points gives the float32 result
+    rounded once; the extension reports the build that ran (the requested one, or the widest
+    this CPU has)."""
     require_cpp()
     expected = expected_kernel_isa(isa)
     done = run_python(
@@ -269,8 +270,57 @@ def test_every_warp_kernel_build_matches_reference(isa):
                         wants = torch.autograd.grad(want, inputs, weight, retain_graph=True)
                         for g, w in zip(grads, wants):
                             torch.testing.assert_close(g, w, rtol=tol, atol=tol)
+        for shape in [(2, 5, 7, 21), (1, 11, 9, 37)]:
+            for mode in ("zeros", "border"):
+                x = torch.randn(*shape).bfloat16()
+                flow = 4 * torch.randn(shape[0], 2, *shape[2:])
+                out = flowdepth_ops.backward_warp(x, flow, mode)
+                ran()
+                # float32 sample points, weights and sums: the float32 kernel's value, rounded once
+                assert torch.equal(out, flowdepth_ops.backward_warp(x.float(), flow, mode).bfloat16())
         print("ok")
         """,
         env={"FLOWDEPTH_OPS_CPU_ISA": isa},
     )
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+@pytest.mark.parametrize(
+    "shape, layout",
+    [
+        ((2, 3, 6, 11), "contiguous"),
+        ((2, 9, 5, 7), "channels_last"),
+        ((2, 4, 9, 5), "strided"),
+        ((0, 3, 4, 5), "contiguous"),
+    ],
+)
+def test_bfloat16_image_at_float32_points_matches_reference(backend, shape, layout, padding_mode):
+    """A bfloat16 x with a float32 flow (what a network under autocast hands the warp): the
+    float32 warp of the same values rounded once, and gradients of the inputs' dtypes."""
+    b, c, h, w = shape
+    x = make(shape, layout=layout, seed=c + 3).bfloat16().requires_grad_(True)
+    flow = make((b, 2, h, w), layout=layout, seed=c + 4, scale=3.0).requires_grad_(True)
+    with use_backend(backend):
+        out = flowdepth_ops.backward_warp(x, flow, padding_mode)
+    assert out.dtype == torch.bfloat16 and out.shape == x.shape
+    x32 = x.detach().float().requires_grad_(True)
+    flow32 = flow.detach().clone().requires_grad_(True)
+    want = reference.backward_warp(x32, flow32, padding_mode)
+    # one bfloat16 rounding of values that agree to float32 round-off
+    torch.testing.assert_close(out.float(), want, rtol=2**-8, atol=1e-6)
+    weight = make(out.shape, seed=c + 5)
+    grads = torch.autograd.grad(out, (x, flow), weight.bfloat16())
+    wants = torch.autograd.grad(want, (x32, flow32), weight.bfloat16().float())
+    assert grads[0].dtype == torch.bfloat16 and grads[1].dtype == torch.float32
+    torch.testing.assert_close(grads[0].float(), wants[0], rtol=2**-8, atol=1e-5)
+    # grad_flow reads the bfloat16 output's gradient: float32 sums of the same products
+    torch.testing.assert_close(grads[1], wants[1], rtol=1e-4, atol=1e-4)
+
+
+def test_mixed_dtypes_other_than_a_float32_flow_raise():
+    x, flow = make((1, 2, 3, 4)), make((1, 2, 3, 4), seed=1)
+    with pytest.raises(TypeError, match="flow must have the dtype of x"):
+        flowdepth_ops.backward_warp(x, flow.bfloat16())  # a float32 image, a bfloat16 flow
+    with pytest.raises(TypeError, match="flow must have the dtype of x"):
+        flowdepth_ops.backward_warp(x.bfloat16(), flow.double())

@@ -13,9 +13,13 @@
 // planes only and gathers those channels' share of grad_flow in the same pass, and the shares
 // are summed over blocks in block order, so results never depend on the thread count.
 //
+// bfloat16 images: the forward samples them at float32 points with float32 weights and sums,
+// rounding each output once; the backward runs the float32 kernels on float32 copies.
+//
 // The kernels (backward_warp_kernels.inc) are built portable, for AVX2 and for AVX-512, and
 // the widest this CPU runs is chosen at run time (isa.h). The x86 builds are compiled without
 // FMA contraction, so every build gives the same bits.
+#include <ATen/OpMathType.h>
 #include <torch/library.h>
 
 #include <algorithm>
@@ -40,10 +44,13 @@ bool parse_padding_mode(std::string_view padding_mode) {
   return padding_mode == "border";
 }
 
+// x float32/float64 with a flow of its dtype, or a bfloat16 x with a bfloat16 or float32 flow.
 void check_warp_args(const at::Tensor& x, const at::Tensor& flow) {
-  check_nchw(x, "x");
-  check_nchw(flow, "flow");
-  check_same_dtype(flow, "flow", x, "x");
+  check_nchw(x, "x", true);
+  check_nchw(flow, "flow", true);
+  if (!(x.scalar_type() == at::kBFloat16 && flow.scalar_type() == at::kFloat)) {
+    check_same_dtype(flow, "flow", x, "x");
+  }
   TORCH_CHECK_VALUE(flow.size(1) == 2, "flow must have 2 channels (u, v), got shape ",
                     flow.sizes());
   check_same_batch_and_space(flow, "flow", x, "x");
@@ -80,12 +87,14 @@ at::Tensor backward_warp_forward_cpu(const at::Tensor& x, const at::Tensor& flow
   const bool border =
       parse_padding_mode(std::string_view(padding_mode.data(), padding_mode.size()));
   const auto xc = x.contiguous();
-  const auto fc = flow.contiguous();
+  // A bfloat16 image is sampled at float32 points (a bfloat16 flow is converted exactly).
+  const auto fc = (x.scalar_type() == at::kBFloat16 ? flow.to(at::kFloat) : flow).contiguous();
   auto out = at::empty(xc.sizes(), xc.options());
   if (out.numel() == 0) return out;
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "backward_warp_forward_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND(at::kBFloat16, x.scalar_type(), "backward_warp_forward_cpu", [&] {
+    using flow_t = at::opmath_type<scalar_t>;
     FLOWDEPTH_OPS_KERNEL(warp_forward_kernel<scalar_t>, xc.const_data_ptr<scalar_t>(),
-                         fc.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), x.size(0),
+                         fc.const_data_ptr<flow_t>(), out.mutable_data_ptr<scalar_t>(), x.size(0),
                          x.size(1), x.size(2), x.size(3), border);
   });
   return out;
@@ -98,11 +107,17 @@ std::tuple<at::Tensor, at::Tensor> backward_warp_backward_cpu(const at::Tensor& 
                                                               c10::string_view padding_mode,
                                                               std::array<bool, 2> needs) {
   check_warp_args(x, flow);
-  check_nchw(grad_output, "grad_output");
+  check_nchw(grad_output, "grad_output", true);
   check_same_dtype(grad_output, "grad_output", x, "x");
   check_same_shape(grad_output, "grad_output", x, "x");
   const bool border =
       parse_padding_mode(std::string_view(padding_mode.data(), padding_mode.size()));
+  if (x.scalar_type() == at::kBFloat16) {
+    // float32 gradients of float32 copies, rounded once to the inputs' dtypes
+    auto [grad_x, grad_flow] = backward_warp_backward_cpu(
+        grad_output.to(at::kFloat), x.to(at::kFloat), flow.to(at::kFloat), padding_mode, needs);
+    return {grad_x.to(at::kBFloat16), grad_flow.to(flow.scalar_type())};
+  }
   const bool need_x = needs[0], need_flow = needs[1];
   const auto go = grad_output.contiguous();
   const auto xc = x.contiguous();

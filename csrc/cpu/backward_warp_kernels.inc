@@ -5,6 +5,7 @@
 // guards make these repeats no-ops); they are here so that the file also compiles on its own
 // (editors, linters, tests/test_cpp_sources.py). So no #include here may name a header
 // backward_warp.cpp does not include first.
+#include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
@@ -90,9 +91,12 @@ inline void tap_weights(const Tap<scalar_t>& t, scalar_t w[4]) {
   w[3] = (t.flags & 8) ? t.fy * t.fx : 0;
 }
 
-template <typename scalar_t>
-void warp_forward_kernel(const scalar_t* x, const scalar_t* flow, scalar_t* out, int64_t B,
-                         int64_t C, int64_t H, int64_t W, bool border) {
+// image_t is x's element type; sample points, weights and sums are in its opmath type (float
+// for bfloat16 images, whose outputs are rounded once), which is also the flow's.
+template <typename image_t>
+void warp_forward_kernel(const image_t* x, const at::opmath_type<image_t>* flow, image_t* out,
+                         int64_t B, int64_t C, int64_t H, int64_t W, bool border) {
+  using scalar_t = at::opmath_type<image_t>;
   const int64_t plane = H * W;
   at::parallel_for(0, B * H, row_grain(4 * C * W), [&](int64_t begin, int64_t end) {
     std::vector<Tap<scalar_t>> taps(W);
@@ -106,22 +110,23 @@ void warp_forward_kernel(const scalar_t* x, const scalar_t* flow, scalar_t* out,
         tap_weights(taps[xi], &weights[4 * xi]);
       }
       for (int64_t c = 0; c < C; ++c) {
-        const scalar_t* src = x + (b * C + c) * plane;
-        scalar_t* dst = out + (b * C + c) * plane + y * W;
+        const image_t* src = x + (b * C + c) * plane;
+        image_t* dst = out + (b * C + c) * plane + y * W;
         for (int64_t xi = 0; xi < W; ++xi) {
           const auto& t = taps[xi];
           const scalar_t* w = &weights[4 * xi];
           if ((t.flags & kAllInside) == kAllInside) {
-            const scalar_t* s = src + t.base;
-            dst[xi] = w[0] * s[0] + w[1] * s[1] + w[2] * s[W] + w[3] * s[W + 1];
+            const image_t* s = src + t.base;
+            dst[xi] = image_t(w[0] * scalar_t(s[0]) + w[1] * scalar_t(s[1]) +
+                              w[2] * scalar_t(s[W]) + w[3] * scalar_t(s[W + 1]));
             continue;
           }
           const int64_t offset[4] = {0, 1, W, W + 1};
           scalar_t value = 0;
           for (int k = 0; k < 4; ++k) {
-            if (t.flags >> k & 1) value += w[k] * src[t.base + offset[k]];
+            if (t.flags >> k & 1) value += w[k] * scalar_t(src[t.base + offset[k]]);
           }
-          dst[xi] = (t.flags & kNaN) ? std::numeric_limits<scalar_t>::quiet_NaN() : value;
+          dst[xi] = image_t((t.flags & kNaN) ? std::numeric_limits<scalar_t>::quiet_NaN() : value);
         }
       }
     }

@@ -8,7 +8,8 @@
 // The kernels (correlation_kernels.inc) read f2 through zero-padded row buffers, so the inner
 // loops run over contiguous lane chunks of the W axis without bounds checks and vectorise;
 // out-of-image f2 samples are real zeros, so NaN/Inf in f1 propagate exactly as in the padded
-// reference.
+// reference. bfloat16 inputs (the plain and the dual-head cost volume) are summed in float32 and
+// each output is rounded once; their backward runs the float32 kernels on float32 copies.
 
 // Everything correlation_kernels.inc includes comes first, outside the ISA namespaces below.
 #include <ATen/OpMathType.h>
@@ -54,10 +55,9 @@ namespace avx512 {
 #endif
 
 CorrelationGeometry check_correlation_args(const at::Tensor& f1, const at::Tensor& f2,
-                                           int64_t max_displacement, int64_t dilation_patch,
-                                           bool allow_bfloat16 = true) {
-  check_nchw(f1, "f1", allow_bfloat16);
-  check_nchw(f2, "f2", allow_bfloat16);
+                                           int64_t max_displacement, int64_t dilation_patch) {
+  check_nchw(f1, "f1", true);
+  check_nchw(f2, "f2", true);
   check_same_dtype(f2, "f2", f1, "f1");
   check_same_shape(f2, "f2", f1, "f1");
   TORCH_CHECK_VALUE(max_displacement >= 0, "max_displacement must be >= 0, got ", max_displacement);
@@ -143,8 +143,8 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cpu(const at::Tensor& gr
 std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
     const at::Tensor& f1, const at::Tensor& m1, const at::Tensor& f2, const at::Tensor& m2,
     int64_t max_displacement, int64_t dilation_patch, bool keep_feature_cost) {
-  const auto gf = check_correlation_args(f1, f2, max_displacement, dilation_patch, false);
-  const auto gm = check_correlation_args(m1, m2, max_displacement, dilation_patch, false);
+  const auto gf = check_correlation_args(f1, f2, max_displacement, dilation_patch);
+  const auto gm = check_correlation_args(m1, m2, max_displacement, dilation_patch);
   check_same_dtype(m1, "m1", f1, "f1");
   check_same_batch_and_space(m1, "m1", f1, "f1");
   const auto a = f1.contiguous(), b = f2.contiguous();
@@ -154,13 +154,14 @@ std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
   auto feature_cost =
       keep_feature_cost ? at::empty(shape, f1.options()) : at::empty({0}, f1.options());
   if (out.numel() == 0) return {out, feature_cost};
-  AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "dual_head_correlation_forward_cpu", [&] {
-    FLOWDEPTH_OPS_KERNEL(dual_head_correlation_kernel<scalar_t>, a.const_data_ptr<scalar_t>(),
-                         ma.const_data_ptr<scalar_t>(), b.const_data_ptr<scalar_t>(),
-                         mb.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(),
-                         keep_feature_cost ? feature_cost.mutable_data_ptr<scalar_t>() : nullptr,
-                         gf, gm);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND(
+      at::kBFloat16, f1.scalar_type(), "dual_head_correlation_forward_cpu", [&] {
+        FLOWDEPTH_OPS_KERNEL(
+            dual_head_correlation_kernel<scalar_t>, a.const_data_ptr<scalar_t>(),
+            ma.const_data_ptr<scalar_t>(), b.const_data_ptr<scalar_t>(),
+            mb.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(),
+            keep_feature_cost ? feature_cost.mutable_data_ptr<scalar_t>() : nullptr, gf, gm);
+      });
   return {out, feature_cost};
 }
 
@@ -174,11 +175,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
     const at::Tensor& grad_output, const at::Tensor& f1, const at::Tensor& m1, const at::Tensor& f2,
     const at::Tensor& m2, const at::Tensor& feature_cost, int64_t max_displacement,
     int64_t dilation_patch) {
-  const auto gf = check_correlation_args(f1, f2, max_displacement, dilation_patch, false);
-  const auto gm = check_correlation_args(m1, m2, max_displacement, dilation_patch, false);
+  const auto gf = check_correlation_args(f1, f2, max_displacement, dilation_patch);
+  const auto gm = check_correlation_args(m1, m2, max_displacement, dilation_patch);
   check_same_dtype(m1, "m1", f1, "f1");
   check_same_batch_and_space(m1, "m1", f1, "f1");
-  check_nchw(grad_output, "grad_output");
+  check_nchw(grad_output, "grad_output", true);
   check_same_dtype(grad_output, "grad_output", f1, "f1");
   check_cost_volume_shape(grad_output, "grad_output", gf);
   const std::vector<int64_t> shape{gf.batch, gf.size() * gf.size(), gf.height, gf.width};
@@ -186,6 +187,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
   TORCH_CHECK_VALUE(!saved || feature_cost.sizes() == at::IntArrayRef(shape),
                     "feature_cost must be empty or have shape ", at::IntArrayRef(shape), ", got ",
                     feature_cost.sizes());
+  if (f1.scalar_type() == at::kBFloat16) {
+    // float32 gradients of float32 copies (the feature cost recomputed in float32), rounded once
+    const auto up = [](const at::Tensor& t) { return t.to(at::kFloat); };
+    auto [grad_f1, grad_m1, grad_f2, grad_m2] = dual_head_correlation_backward_cpu(
+        up(grad_output), up(f1), up(m1), up(f2), up(m2),
+        at::empty({0}, f1.options().dtype(at::kFloat)), max_displacement, dilation_patch);
+    const auto down = [](const at::Tensor& t) { return t.to(at::kBFloat16); };
+    return {down(grad_f1), down(grad_m1), down(grad_f2), down(grad_m2)};
+  }
   const auto a = f1.contiguous(), b = f2.contiguous();
   const auto ma = m1.contiguous(), mb = m2.contiguous();
   auto grad_f1 = at::empty(a.sizes(), a.options()), grad_f2 = at::empty(b.sizes(), b.options());

@@ -1,7 +1,8 @@
 // Dual-head product Psi = M (x) Phi on the CPU: out[b, k*C + c] = masks[b, k] * features[b, c].
 //
 // Forward is parallel over output planes; the backward gathers per (batch x row), so each
-// task owns its rows of both gradients and sums in a fixed order (deterministic).
+// task owns its rows of both gradients and sums in a fixed order (deterministic). bfloat16:
+// each product is rounded once; the backward sums float32 copies and rounds once.
 #include <torch/library.h>
 
 #include <vector>
@@ -12,8 +13,8 @@ namespace flowdepth_ops {
 namespace {
 
 void check_dual_head_args(const at::Tensor& features, const at::Tensor& masks) {
-  check_nchw(features, "features");
-  check_nchw(masks, "masks");
+  check_nchw(features, "features", true);
+  check_nchw(masks, "masks", true);
   check_same_dtype(masks, "masks", features, "features");
   check_same_batch_and_space(masks, "masks", features, "features");
 }
@@ -71,10 +72,12 @@ at::Tensor dual_head_product_forward_cpu(const at::Tensor& features, const at::T
   const int64_t B = f.size(0), C = f.size(1), K = m.size(1), H = f.size(2), W = f.size(3);
   auto out = at::empty({B, K * C, H, W}, f.options());
   if (out.numel() == 0) return out;
-  AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "dual_head_product_forward_cpu", [&] {
-    dual_head_forward_kernel<scalar_t>(f.const_data_ptr<scalar_t>(), m.const_data_ptr<scalar_t>(),
-                                       out.mutable_data_ptr<scalar_t>(), B, K, C, H * W);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND(
+      at::kBFloat16, f.scalar_type(), "dual_head_product_forward_cpu", [&] {
+        dual_head_forward_kernel<scalar_t>(f.const_data_ptr<scalar_t>(),
+                                           m.const_data_ptr<scalar_t>(),
+                                           out.mutable_data_ptr<scalar_t>(), B, K, C, H * W);
+      });
   return out;
 }
 
@@ -82,8 +85,14 @@ std::tuple<at::Tensor, at::Tensor> dual_head_product_backward_cpu(const at::Tens
                                                                   const at::Tensor& features,
                                                                   const at::Tensor& masks) {
   check_dual_head_args(features, masks);
-  check_nchw(grad_output, "grad_output");
+  check_nchw(grad_output, "grad_output", true);
   check_same_dtype(grad_output, "grad_output", features, "features");
+  if (features.scalar_type() == at::kBFloat16) {
+    // float32 sums over the heads and channels, rounded once
+    auto [grad_f, grad_m] = dual_head_product_backward_cpu(
+        grad_output.to(at::kFloat), features.to(at::kFloat), masks.to(at::kFloat));
+    return {grad_f.to(at::kBFloat16), grad_m.to(at::kBFloat16)};
+  }
   const auto f = features.contiguous();
   const auto m = masks.contiguous();
   const int64_t B = f.size(0), C = f.size(1), K = m.size(1), H = f.size(2), W = f.size(3);

@@ -134,8 +134,10 @@ def pixel_normalise(x: torch.Tensor) -> torch.Tensor:
 
 def warp_to_first(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     """Backward-warp second-frame ``x (N, C, h, w)`` by ``flow (N, 2, h, w)``; samples outside
-    the image are zeroed (PWC-Net's warp mask)."""
-    return backward_warp(x, flow) * backward_warp_mask(flow)
+    the image are zeroed (PWC-Net's warp mask). The result has the warp's dtype (bfloat16 for
+    bfloat16 features at inference under autocast, the float32 mask does not promote it)."""
+    warped = backward_warp(x, flow)
+    return warped * backward_warp_mask(flow).to(warped.dtype)
 
 
 def cost_volume(

@@ -3,7 +3,8 @@
 ``bfloat16`` runs the networks' forward (and so their backward) under ``torch.autocast``:
 convolutions and matrix products in bfloat16, the weights, gradients and Adam state stay
 float32 (autocast casts a copy per step; no loss scaling is needed with bfloat16's range). The
-custom ops (cost volume, warps) run in float32 under autocast, the flows leave every decoder
+custom ops (cost volume, warps) run in float32 wherever a gradient can be asked for (the EMA
+teacher, run without gradients, takes their bfloat16 kernels), the flows leave every decoder
 level in float32 (``models.layers.float32_flow``), and every network output is cast to float32
 before the losses, so photometric error, SSIM, smoothness and the occlusion check are
 computed exactly as in a float32 run. ``auto`` picks bfloat16 where it is fast: a CPU with AMX
