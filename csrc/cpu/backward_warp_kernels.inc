@@ -91,6 +91,29 @@ inline void tap_weights(const Tap<scalar_t>& t, scalar_t w[4]) {
   w[3] = (t.flags & 8) ? t.fy * t.fx : 0;
 }
 
+// The source row the next output row is likely to touch first: two below the bottom-most sample
+// point of this row. As y grows, rows enter the window of the taps at its bottom edge whatever the
+// flow's sign. -1 when no point of the row lies inside (NaN, or all above the image).
+template <typename scalar_t>
+inline int64_t next_source_row(scalar_t bottom_py, int64_t H) {
+  if (!(bottom_py > -1)) return -1;
+  const scalar_t capped = std::min(bottom_py, scalar_t(H - 1));
+  return std::min<int64_t>(static_cast<int64_t>(capped) + 2, H - 1);
+}
+
+// Asks for the cache lines of `bytes` bytes at `row` (for writing with kWrite). At batch 4 the
+// image leaves the caches, and the taps' scattered first touches of each new row miss one by
+// one; fetching the row a whole output row ahead hides that (benchmarks/README.md).
+template <bool kWrite = false>
+inline void prefetch_row(const void* row, int64_t bytes) {
+#if defined(__GNUC__)
+  const char* p = static_cast<const char*>(row);
+  for (int64_t offset = 0; offset < bytes; offset += 64) __builtin_prefetch(p + offset, kWrite);
+#else
+  (void)row, (void)bytes;
+#endif
+}
+
 // image_t is x's element type; sample points, weights and sums are in its opmath type (float
 // for bfloat16 images, whose outputs are rounded once), which is also the flow's.
 template <typename image_t>
@@ -105,13 +128,18 @@ void warp_forward_kernel(const image_t* x, const at::opmath_type<image_t>* flow,
       const int64_t b = row / H, y = row % H;
       const scalar_t* u = flow + b * 2 * plane + y * W;
       const scalar_t* v = u + plane;
+      scalar_t bottom_py = -std::numeric_limits<scalar_t>::infinity();
       for (int64_t xi = 0; xi < W; ++xi) {
-        taps[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], scalar_t(y) + v[xi], H, W, border);
+        const scalar_t py = scalar_t(y) + v[xi];
+        bottom_py = std::fmax(bottom_py, py);
+        taps[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], py, H, W, border);
         tap_weights(taps[xi], &weights[4 * xi]);
       }
+      const int64_t ahead = next_source_row(bottom_py, H);
       for (int64_t c = 0; c < C; ++c) {
         const image_t* src = x + (b * C + c) * plane;
         image_t* dst = out + (b * C + c) * plane + y * W;
+        if (ahead >= 0) prefetch_row(src + ahead * W, W * int64_t(sizeof(image_t)));
         for (int64_t xi = 0; xi < W; ++xi) {
           const auto& t = taps[xi];
           const scalar_t* w = &weights[4 * xi];
@@ -146,15 +174,20 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
   const int64_t plane = H * W;
   const int64_t blocks = (C + kWarpChannelBlock - 1) / kWarpChannelBlock;
   std::unique_ptr<Tap<scalar_t>[]> taps(new Tap<scalar_t>[B * plane]);
+  std::vector<int64_t> ahead(B * H);  // next_source_row of each output row
   at::parallel_for(0, B * H, row_grain(16 * W), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
       const scalar_t* u = flow + b * 2 * plane + y * W;
       const scalar_t* v = u + plane;
       Tap<scalar_t>* trow = taps.get() + row * W;
+      scalar_t bottom_py = -std::numeric_limits<scalar_t>::infinity();
       for (int64_t xi = 0; xi < W; ++xi) {
-        trow[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], scalar_t(y) + v[xi], H, W, border);
+        const scalar_t py = scalar_t(y) + v[xi];
+        bottom_py = std::fmax(bottom_py, py);
+        trow[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], py, H, W, border);
       }
+      ahead[row] = next_source_row(bottom_py, H);
     }
   });
   at::parallel_for(0, B * blocks, 1, [&](int64_t begin, int64_t end) {
@@ -174,10 +207,15 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
         const Tap<scalar_t>* trow = taps.get() + b * plane + y * W;
         std::fill(acc_u.begin(), acc_u.end(), scalar_t(0));
         std::fill(acc_v.begin(), acc_v.end(), scalar_t(0));
+        const int64_t next = ahead[b * H + y];
         for (int64_t c = c_begin; c < c_end; ++c) {
           const scalar_t* src = x + (b * C + c) * plane;
           const scalar_t* g = grad + (b * C + c) * plane + y * W;
           scalar_t* dst = kWantX ? grad_x + (b * C + c) * plane : nullptr;
+          if (next >= 0) {
+            if (kWantFlow) prefetch_row(src + next * W, W * int64_t(sizeof(scalar_t)));
+            if (kWantX) prefetch_row<true>(dst + next * W, W * int64_t(sizeof(scalar_t)));
+          }
           for (int64_t xi = 0; xi < W; ++xi) {
             const auto& t = trow[xi];
             const uint32_t inside = t.flags & kAllInside;
