@@ -27,7 +27,8 @@ from . import _extension
 
 ENV_VAR = "FLOWDEPTH_OPS_BACKEND"
 FLOAT_DTYPES = frozenset({torch.float16, torch.bfloat16, torch.float32, torch.float64})
-# What the C++ kernels are compiled for (AT_DISPATCH_FLOATING_TYPES); correlation adds bfloat16.
+# What every C++ kernel is compiled for (AT_DISPATCH_FLOATING_TYPES); the cost volumes, the
+# warp and the dual-head product register bfloat16 as well.
 CPP_DTYPES = frozenset({torch.float32, torch.float64})
 # Backends tried in order for tensors on each device; devices not listed get the reference.
 AUTO_ORDER: dict[str, tuple[str, ...]] = {
