@@ -125,6 +125,11 @@ def sample_inputs(dtype=torch.float32) -> list[Sample]:
     return samples
 
 
+# A float32 sum rounded once to bfloat16 (half an ulp, 2^-9 relative), against the float32
+# reference; a bfloat16 running sum over C = 196 channels would be off by ~3 %.
+BFLOAT16_TOLERANCE = {"rtol": 8e-3, "atol": 1e-3}
+
+
 def tolerances(dtype: torch.dtype) -> dict:
     return (
         {"rtol": 1e-4, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 1e-10, "atol": 1e-12}

@@ -162,7 +162,7 @@ def test_inference_policy_leaves_forced_reference_and_float16_in_float32():
 
 
 @pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
-def test_bfloat16_inference_gradients_flow_where_asked():
+def test_bfloat16_kernels_give_gradients_of_the_inputs_dtypes():
     """Outside the policy (gradients wanted) the same bfloat16 C++ kernels still have a
     backward: the float32 kernels on float32 copies, rounded to the inputs' dtypes."""
     for name in ("backward_warp", "dual_head_correlation", "dual_head_product", "correlation"):

@@ -7,6 +7,7 @@ import textwrap
 import pytest
 import torch
 from ops_samples import (
+    BFLOAT16_TOLERANCE,
     CPP_BUILT,
     ISA_ORDER,
     assert_matches_reference,
@@ -106,11 +107,6 @@ def test_nan_and_inf_propagate_as_values(backend):
     assert out[0, :, 2, 2].isnan().all()
     assert out[0, 4, 0, 0].isinf()
     assert torch.isfinite(out[0, :, 4, 4]).all()
-
-
-# bfloat16 output rounding is half an ulp (2^-9 relative); float32 accumulation keeps the sum
-# error far below that, while a bfloat16 running sum over C = 196 channels is off by ~3%.
-BFLOAT16_TOLERANCE = {"rtol": 8e-3, "atol": 1e-3}
 
 
 @needs_cpp

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from ops_samples import (
+    BFLOAT16_TOLERANCE,
     CPP_BUILT,
     assert_matches_reference,
     make,
@@ -164,9 +165,6 @@ def test_cpp_dual_head_backward_equals_weighted_correlation_backward(
         torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="feature_cost must be empty or have shape"):
         ops.dual_head_correlation_backward(grad, f1, m1, f2, m2, feature_cost[:, :3], 2, 1)
-
-
-BFLOAT16_TOLERANCE = {"rtol": 8e-3, "atol": 1e-3}  # one bfloat16 rounding of a float32 sum
 
 
 @pytest.mark.parametrize(
