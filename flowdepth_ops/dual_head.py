@@ -121,8 +121,12 @@ def _register_fused_correlation() -> None:
     def _(f1, m1, f2, m2, max_displacement, dilation_patch, keep_feature_cost):
         check_fake_4d(f1=f1, m1=m1, f2=f2, m2=m2)
         size = 2 * max_displacement + 1
-        shape = (f1.shape[0], size * size, f1.shape[2], f1.shape[3])
-        return f1.new_empty(shape), f1.new_empty(shape if keep_feature_cost else (0,))
+        batch, _, height, width = f1.shape
+        out = f1.new_empty((batch, size * size, height, width))
+        if not keep_feature_cost:
+            return out, f1.new_empty((0,))
+        # the saved feature cost is laid out by rows (B, H, D*D, W), seen as (B, D*D, H, W)
+        return out, f1.new_empty((batch, height, size * size, width)).permute(0, 2, 1, 3)
 
     @torch.library.register_fake("flowdepth_ops::dual_head_correlation_backward")
     def _(grad_output, f1, m1, f2, m2, feature_cost, max_displacement, dilation_patch):

@@ -47,6 +47,12 @@ CASES = {
     "dual_head_product": lambda t: dual_head_product(t["f1"], t["m1"]),
     "dual_head_correlation": lambda t: dual_head_correlation(t["f1"], t["m1"], t["f2"], t["m2"], 3),
     "warp_correlation": lambda t: warp_correlation(t["f1"], t["f2"], t["flow"], 3),
+    # 5 rows a sample, 10 in all: with 4 threads each task's rows are fewer than the
+    # displacement's reach, so the gradient passes read rows of grad beyond the task's own
+    "correlation_short_tasks": lambda t: correlation(t["f1"][:, :, :5], t["f2"][:, :, 7:12], 4),
+    "dual_head_short_tasks": lambda t: dual_head_correlation(
+        t["f1"][:, :, 2:7], t["m1"][:, :, 2:7], t["f2"][:, :, :5], t["m2"][:, :, :5], 4
+    ),
     "compat_fast": lambda t: spatial_correlation_sample(t["f1"], t["f2"], patch_size=5),
     "compat_general": lambda t: spatial_correlation_sample(
         t["f1"], t["f2"], kernel_size=3, patch_size=3, stride=2, padding=1

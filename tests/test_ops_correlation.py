@@ -64,6 +64,14 @@ def test_displacement_larger_than_image(backend, shape, max_displacement, dilati
     check(shape, max_displacement, dilation_patch)
 
 
+@pytest.mark.parametrize("dilation_patch", [1, 2])
+def test_rows_too_wide_for_the_kernels_row_caches(backend, dilation_patch):
+    """160 channels of 900 columns: the nine (or seventeen, dilated) padded f2 rows one output
+    row reads exceed the kernels' 4 MiB row cache, so the forward and the gradient pass copy each
+    row where it is read instead of keeping a ring of them."""
+    check((1, 160, 5, 900), 4, dilation_patch, seed=5)
+
+
 def test_layout_and_values_match_design():
     """Row-major (dy, dx) channels, mean over C, zero outside: checked on a hand-made case."""
     f1 = torch.zeros(1, 2, 3, 4)

@@ -118,6 +118,25 @@ def test_cpp_fused_op_gradcheck_with_and_without_saved_feature_cost(keep_feature
     torch.testing.assert_close(out, reference.dual_head_correlation(f1, m1, f2, m2, 1, 2))
 
 
+def fused_inputs():
+    f1, f2 = (make((2, 3, 5, 7), seed=s, requires_grad=True) for s in (1, 2))
+    m1, m2 = (make_masks((2, 2, 5, 7), seed=s, requires_grad=True) for s in (3, 4))
+    return f1, m1, f2, m2
+
+
+@pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+def test_cpp_fused_op_saves_the_feature_cost_by_rows():
+    """The forward's second output is corr(f1, f2) with the D*D rows of each image row side by
+    side in memory (a (B, H, D*D, W) block seen as (B, D*D, H, W)), as its fake says."""
+    ops = torch.ops.flowdepth_ops
+    f1, m1, f2, m2 = fused_inputs()
+    out, feature_cost = ops.dual_head_correlation_forward(f1, m1, f2, m2, 2, 1, True)
+    torch.testing.assert_close(feature_cost, ops.correlation_forward(f1, f2, 2, 1))
+    assert feature_cost.shape == (2, 25, 5, 7)
+    assert feature_cost.permute(0, 2, 1, 3).is_contiguous()
+    torch.library.opcheck(ops.dual_head_correlation_forward, (f1, m1, f2, m2, 2, 1, True))
+
+
 def test_warp_correlation_equals_composition(backend):
     f1, f2 = make((2, 4, 6, 8), seed=1), make((2, 4, 6, 8), seed=2)
     flow = make((2, 2, 6, 8), seed=3, scale=2.0)

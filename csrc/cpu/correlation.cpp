@@ -84,22 +84,10 @@ at::Tensor correlation_forward_cpu(const at::Tensor& f1, const at::Tensor& f2,
   if (out.numel() == 0) return out;
   AT_DISPATCH_FLOATING_TYPES_AND(at::kBFloat16, f1.scalar_type(), "correlation_forward_cpu", [&] {
     FLOWDEPTH_OPS_KERNEL(correlation_forward_kernel<scalar_t>, a.const_data_ptr<scalar_t>(),
-                         b.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), g);
+                         b.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), g,
+                         CostLayout::planes(g));
   });
   return out;
-}
-
-// The correlation gradients of `grad` (contiguous, float32/float64) for each term of
-// f1_terms (term.other = f2, term.out = grad_f1) and of f2_terms (term.other = f1,
-// term.out = grad_f2): one pass over grad per side, whatever the number of terms.
-template <typename scalar_t>
-void run_gradient_terms(const at::Tensor& grad, const std::vector<GradientTerm<scalar_t>>& f1_terms,
-                        const std::vector<GradientTerm<scalar_t>>& f2_terms,
-                        const CorrelationGeometry& g) {
-  const scalar_t* go = grad.const_data_ptr<scalar_t>();
-  const int64_t count = static_cast<int64_t>(f1_terms.size());
-  FLOWDEPTH_OPS_KERNEL(correlation_grad_f1_kernel<scalar_t>, go, f1_terms.data(), count, g);
-  FLOWDEPTH_OPS_KERNEL(correlation_grad_f2_kernel<scalar_t>, go, f2_terms.data(), count, g);
 }
 
 // (grad_f1, grad_f2) of sum(grad * corr(f1, f2)) for contiguous float32/float64 tensors.
@@ -110,10 +98,14 @@ std::tuple<at::Tensor, at::Tensor> correlation_gradients(const at::Tensor& grad,
   auto grad_f2 = at::empty(f2.sizes(), f2.options());
   if (grad_f1.numel() == 0) return {grad_f1, grad_f2};
   AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "correlation_gradients", [&] {
-    const int64_t C = g.channels;
-    run_gradient_terms<scalar_t>(
-        grad, {{nullptr, f2.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), C}},
-        {{nullptr, f1.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), C}}, g);
+    const GradientTerm<scalar_t> term{nullptr,
+                                      f1.const_data_ptr<scalar_t>(),
+                                      f2.const_data_ptr<scalar_t>(),
+                                      grad_f1.mutable_data_ptr<scalar_t>(),
+                                      grad_f2.mutable_data_ptr<scalar_t>(),
+                                      g.channels};
+    FLOWDEPTH_OPS_KERNEL(correlation_gradients_kernel<scalar_t>, grad.const_data_ptr<scalar_t>(),
+                         &term, 1, g);
   });
   return {grad_f1, grad_f2};
 }
@@ -138,8 +130,28 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cpu(const at::Tensor& gr
   return correlation_gradients(grad_output.contiguous(), f1.contiguous(), f2.contiguous(), g);
 }
 
-// (out, feature_cost): out = corr(f1, f2) * corr(m1, m2); feature_cost = corr(f1, f2) when
-// keep_feature_cost (the backward needs it), else an empty tensor.
+// An uninitialised cost volume of shape (B, D*D, H, W) laid out by rows (CostLayout::rows): the
+// permuted view of a contiguous (B, H, D*D, W) tensor.
+at::Tensor empty_cost_by_rows(const CorrelationGeometry& g, const at::TensorOptions& options) {
+  return at::empty({g.batch, g.height, g.size() * g.size(), g.width}, options)
+      .permute({0, 2, 1, 3});
+}
+
+// corr(f1, f2) laid out by rows, for contiguous float32/float64 tensors.
+at::Tensor feature_cost_by_rows(const at::Tensor& f1, const at::Tensor& f2,
+                                const CorrelationGeometry& g) {
+  auto cost = empty_cost_by_rows(g, f1.options());
+  if (cost.numel() == 0) return cost;
+  AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "feature_cost_by_rows", [&] {
+    FLOWDEPTH_OPS_KERNEL(correlation_forward_kernel<scalar_t>, f1.const_data_ptr<scalar_t>(),
+                         f2.const_data_ptr<scalar_t>(), cost.mutable_data_ptr<scalar_t>(), g,
+                         CostLayout::rows(g));
+  });
+  return cost;
+}
+
+// (out, feature_cost): out = corr(f1, f2) * corr(m1, m2); feature_cost = corr(f1, f2), laid out
+// by rows, when keep_feature_cost (the backward needs it), else an empty tensor.
 std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
     const at::Tensor& f1, const at::Tensor& m1, const at::Tensor& f2, const at::Tensor& m2,
     int64_t max_displacement, int64_t dilation_patch, bool keep_feature_cost) {
@@ -152,7 +164,7 @@ std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
   const std::vector<int64_t> shape{gf.batch, gf.size() * gf.size(), gf.height, gf.width};
   auto out = at::empty(shape, f1.options());
   auto feature_cost =
-      keep_feature_cost ? at::empty(shape, f1.options()) : at::empty({0}, f1.options());
+      keep_feature_cost ? empty_cost_by_rows(gf, f1.options()) : at::empty({0}, f1.options());
   if (out.numel() == 0) return {out, feature_cost};
   AT_DISPATCH_FLOATING_TYPES_AND(
       at::kBFloat16, f1.scalar_type(), "dual_head_correlation_forward_cpu", [&] {
@@ -168,9 +180,10 @@ std::tuple<at::Tensor, at::Tensor> dual_head_correlation_forward_cpu(
 // Gradients of dual_head_correlation: d(cf * cm) = cm * d(cf) + cf * d(cm), i.e. the correlation
 // backward of (f1, f2) with the gradient weighted by the mask cost volume and that of (m1, m2)
 // weighted by the feature cost volume, the weights applied as the gradient rows are read (no
-// grad * cost temporaries) and both weighted terms taken from one read of the gradient per
-// side. `feature_cost` is the forward's, or empty to recompute it; the mask cost (K channels)
-// is recomputed row by row inside the gradient kernels, never stored.
+// grad * cost temporaries) and all four gradients taken from one read of the gradient.
+// `feature_cost` is the forward's (laid out by rows; another layout is copied), or empty to
+// recompute it; the mask cost (K channels) is recomputed row by row inside the gradient kernel,
+// never stored.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation_backward_cpu(
     const at::Tensor& grad_output, const at::Tensor& f1, const at::Tensor& m1, const at::Tensor& f2,
     const at::Tensor& m2, const at::Tensor& feature_cost, int64_t max_displacement,
@@ -201,22 +214,23 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
   auto grad_f1 = at::empty(a.sizes(), a.options()), grad_f2 = at::empty(b.sizes(), b.options());
   auto grad_m1 = at::empty(ma.sizes(), ma.options()), grad_m2 = at::empty(mb.sizes(), mb.options());
   if (grad_f1.numel() == 0 && grad_m1.numel() == 0) return {grad_f1, grad_m1, grad_f2, grad_m2};
-  const auto feature_volume = saved
-                                  ? feature_cost.contiguous()
-                                  : correlation_forward_cpu(a, b, max_displacement, dilation_patch);
+  // By rows: a no-op for the forward's saved cost; other layouts are copied once.
+  const auto feature_volume =
+      saved ? feature_cost.permute({0, 2, 1, 3}).contiguous().permute({0, 2, 1, 3})
+            : feature_cost_by_rows(a, b, gf);
   const auto go = grad_output.contiguous();
   AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "dual_head_correlation_backward_cpu", [&] {
-    const scalar_t* by_feature = feature_volume.const_data_ptr<scalar_t>();
-    const int64_t C = gf.channels, K = gm.channels;
     const RecomputedCost<scalar_t> by_mask{ma.const_data_ptr<scalar_t>(),
-                                           mb.const_data_ptr<scalar_t>(), K};
-    run_gradient_terms<scalar_t>(
-        go,
-        {{nullptr, b.const_data_ptr<scalar_t>(), grad_f1.mutable_data_ptr<scalar_t>(), C, by_mask},
-         {by_feature, mb.const_data_ptr<scalar_t>(), grad_m1.mutable_data_ptr<scalar_t>(), K}},
-        {{nullptr, a.const_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), C, by_mask},
-         {by_feature, ma.const_data_ptr<scalar_t>(), grad_m2.mutable_data_ptr<scalar_t>(), K}},
-        gf);
+                                           mb.const_data_ptr<scalar_t>(), gm.channels};
+    const GradientTerm<scalar_t> terms[] = {
+        {nullptr, a.const_data_ptr<scalar_t>(), b.const_data_ptr<scalar_t>(),
+         grad_f1.mutable_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), gf.channels,
+         by_mask},
+        {feature_volume.const_data_ptr<scalar_t>(), ma.const_data_ptr<scalar_t>(),
+         mb.const_data_ptr<scalar_t>(), grad_m1.mutable_data_ptr<scalar_t>(),
+         grad_m2.mutable_data_ptr<scalar_t>(), gm.channels}};
+    FLOWDEPTH_OPS_KERNEL(correlation_gradients_kernel<scalar_t>, go.const_data_ptr<scalar_t>(),
+                         terms, 2, gf);
   });
   return {grad_f1, grad_m1, grad_f2, grad_m2};
 }

@@ -226,7 +226,7 @@ class RowCorrelator {
 
 template <typename scalar_t>
 void correlation_forward_kernel(const scalar_t* f1, const scalar_t* f2, scalar_t* out,
-                                const CorrelationGeometry& g) {
+                                const CorrelationGeometry& g, const CostLayout& layout) {
   using acc_t = at::opmath_type<scalar_t>;
   constexpr int64_t L = Simd<acc_t>::lanes;
   const int64_t D = g.size(), W = g.width, H = g.height, C = g.channels;
@@ -241,13 +241,13 @@ void correlation_forward_kernel(const scalar_t* f1, const scalar_t* f2, scalar_t
       for (int64_t i = 0; i < D; ++i) {
         for (int64_t q = 0; q < rc.chunks(); ++q) {
           const int64_t n = std::min(L, W - q * L);
-          scalar_t* dst = out + (b * D + i) * D * g.plane() + y * W + q * L;
+          scalar_t* dst = out + layout.offset(b, i * D, y) + q * L;
           for_each_column_group(D, [&](int64_t j0, auto group) {
             constexpr int G = decltype(group)::value;
             Vec<acc_t> sums[G];
             rc.template columns<G>(q, i, j0, sums);
             for (int j = 0; j < G; ++j) {
-              write_lanes<acc_t>(dst + (j0 + j) * g.plane(), sums[j] * scale, n);
+              write_lanes<acc_t>(dst + (j0 + j) * layout.displacement, sums[j] * scale, n);
             }
           });
         }
@@ -258,7 +258,8 @@ void correlation_forward_kernel(const scalar_t* f1, const scalar_t* f2, scalar_t
 
 // Fused dual-head cost volume (docs/design.md §2.4): out = corr(f1, f2) * corr(m1, m2), each
 // averaged over its own channels, in one pass over rows; `feature_cost` (may be null) receives
-// corr(f1, f2) for the backward. Never forms the K*C product channels.
+// corr(f1, f2) for the backward, laid out by rows (CostLayout::rows). Never forms the K*C product
+// channels.
 template <typename scalar_t>
 void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const scalar_t* f2,
                                   const scalar_t* m2, scalar_t* out, scalar_t* feature_cost,
@@ -269,6 +270,7 @@ void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const 
   const acc_t feature_scale = acc_t(1) / acc_t(std::max<int64_t>(C, 1));
   const acc_t scale = feature_scale / acc_t(std::max<int64_t>(K, 1));
   const int64_t work = std::max<int64_t>(1, D * D * (C + K) * W);
+  const auto out_layout = CostLayout::planes(gf), cost_layout = CostLayout::rows(gf);
   at::parallel_for(0, gf.batch * H, row_grain(work), [&](int64_t begin, int64_t end) {
     RowCorrelator<scalar_t, acc_t> features(gf), masks(gm);
     for (int64_t row = begin; row < end; ++row) {
@@ -278,17 +280,19 @@ void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const 
       for (int64_t i = 0; i < D; ++i) {
         for (int64_t q = 0; q < features.chunks(); ++q) {
           const int64_t n = std::min(L, W - q * L);
-          const int64_t offset = (b * D + i) * D * gf.plane() + y * W + q * L;
+          const int64_t at = out_layout.offset(b, i * D, y) + q * L;
+          const int64_t cost_at = cost_layout.offset(b, i * D, y) + q * L;
           for_each_column_group(D, [&](int64_t j0, auto group) {
             constexpr int G = decltype(group)::value;
             Vec<acc_t> feature_sums[G], mask_sums[G];
             features.template columns<G>(q, i, j0, feature_sums);
             masks.template columns<G>(q, i, j0, mask_sums);
             for (int j = 0; j < G; ++j) {
-              const int64_t at = offset + (j0 + j) * gf.plane();
-              write_lanes<acc_t>(out + at, feature_sums[j] * mask_sums[j] * scale, n);
+              write_lanes<acc_t>(out + at + (j0 + j) * out_layout.displacement,
+                                 feature_sums[j] * mask_sums[j] * scale, n);
               if (feature_cost != nullptr) {
-                write_lanes<acc_t>(feature_cost + at, feature_sums[j] * feature_scale, n);
+                write_lanes<acc_t>(feature_cost + cost_at + (j0 + j) * cost_layout.displacement,
+                                   feature_sums[j] * feature_scale, n);
               }
             }
           });
@@ -423,207 +427,271 @@ class RecomputedRows {
   scalar_t scale_;
 };
 
-// Per-task state of the gradient kernels: for each term, its weighted gradient rows a[j] of the
-// current displacement row and, when its weight is recomputed, the rows that takes.
+// Zero-padded copies of one operand's rows: all `channels` planes of row y of sample b, each plane
+// a row of padded_width entries with the W samples at offset reach. The copies live in a ring of
+// slots keyed by (b, y), so a row the gradient sweep reads at several positions is copied once;
+// when the slots asked for do not fit in kRowCacheBytes, at most one per displacement row is kept
+// and the caller's hint picks it (a row is then copied each time it is asked for). Rows outside
+// the image are zeros.
 template <typename scalar_t>
-struct WeightedRows {
-  WeightedRows(const GradientTerm<scalar_t>* terms, int64_t count, const CorrelationGeometry& g,
-               int64_t row_stride)
-      : terms(terms),
-        count(count),
-        g(g),
-        stride(row_stride),
-        a(count * g.size()),
-        products(count * g.size() * row_stride, scalar_t(0)) {
-    recomputed.reserve(count);
-    for (int64_t t = 0; t < count; ++t) recomputed.emplace_back(terms[t].recomputed, g);
+class PaddedRows {
+ public:
+  PaddedRows(const scalar_t* source, int64_t channels, int64_t slots, const CorrelationGeometry& g)
+      : source_(source), channels_(channels), g_(g) {
+    const int64_t row_bytes = channels * g.padded_width() * int64_t(sizeof(scalar_t));
+    keyed_ = slots * row_bytes <= kRowCacheBytes;
+    slots_ = std::max<int64_t>(1, keyed_ ? slots : std::min(slots, g.size()));
+    rows_.assign(slots_ * channels * g.padded_width(), scalar_t(0));
+    slot_key_.assign(slots_, -1);
   }
 
-  // The rows of `first` (row y) and `second` (row y2) of every recomputed weight.
-  void set_first_rows(int64_t b, int64_t y) {
-    for (auto& rows : recomputed) {
-      if (rows.active()) rows.set_first_row(b, y);
-    }
-  }
-  void set_second_rows(int64_t b, int64_t y2) {
-    for (auto& rows : recomputed) {
-      if (rows.active()) rows.set_second_row(b, y2);
-    }
-  }
-
-  // a[t*D + j] points at grad[at + j*plane ..] times term t's weight at the same place (at the
-  // gradient row itself when the term has none). Each gradient row is read once for all the
-  // terms. `into` is where, inside a product row of `stride` entries, the W products go.
-  void weigh(const scalar_t* grad, int64_t at, int64_t into) {
-    const int64_t D = g.size(), W = g.width;
-    for (int64_t j = 0; j < D; ++j) {
-      const int64_t row = at + j * g.plane();
-      const scalar_t* gj = grad + row;
-      for (int64_t t = 0; t < count; ++t) {
-        const scalar_t* w = terms[t].weight != nullptr ? terms[t].weight + row
-                            : recomputed[t].active()   ? recomputed[t].column(j)
-                                                       : nullptr;
-        scalar_t* product = products.data() + (t * D + j) * stride;
-        if (w == nullptr && into == 0) {
-          a[t * D + j] = gj;
-          continue;
-        }
-        if (w != nullptr) {
-          for (int64_t x = 0; x < W; ++x) product[into + x] = gj[x] * w[x];
-        } else {
-          std::copy(gj, gj + W, product + into);
-        }
-        a[t * D + j] = product;
+  // The padded rows (b, y), y in [-reach, height + reach); `hint` < the number of displacement
+  // rows names the slot when the ring does not fit.
+  const scalar_t* rows(int64_t b, int64_t y, int64_t hint) {
+    const int64_t key = b * (g_.height + 2 * g_.reach()) + y + g_.reach();
+    const int64_t slot = keyed_ ? key % slots_ : hint % slots_;
+    scalar_t* dst = rows_.data() + slot * channels_ * g_.padded_width();
+    if (slot_key_[slot] != key) {
+      const bool inside = y >= 0 && y < g_.height;
+      for (int64_t c = 0; c < channels_; ++c) {
+        const scalar_t* src =
+            inside ? source_ + (b * channels_ + c) * g_.plane() + y * g_.width : nullptr;
+        fill_padded_row(dst + c * g_.padded_width(), src, g_);
       }
+      slot_key_[slot] = key;
     }
+    return dst;
   }
 
-  const GradientTerm<scalar_t>* terms;
-  int64_t count;
-  const CorrelationGeometry& g;
-  int64_t stride;
-  std::vector<const scalar_t*> a;
-  std::vector<scalar_t> products;
-  std::vector<RecomputedRows<scalar_t>> recomputed;
+ private:
+  const scalar_t* source_;
+  int64_t channels_;
+  const CorrelationGeometry& g_;
+  bool keyed_ = false;
+  int64_t slots_ = 1;
+  std::vector<scalar_t> rows_;
+  std::vector<int64_t> slot_key_;
 };
 
-// Zeroes the rows (b, y) of every term's output.
-template <typename scalar_t>
-void zero_output_rows(const GradientTerm<scalar_t>* terms, int64_t count,
-                      const CorrelationGeometry& g, int64_t b, int64_t y) {
-  for (int64_t t = 0; t < count; ++t) {
-    scalar_t* out = terms[t].out + b * terms[t].channels * g.plane() + y * g.width;
-    for (int64_t c = 0; c < terms[t].channels; ++c) {
-      std::fill(out + c * g.plane(), out + c * g.plane() + g.width, scalar_t(0));
-    }
-  }
+// Applies `op` to the W entries of row (b, y) of each of the `channels` planes of `out`.
+template <typename scalar_t, typename Op>
+void for_each_output_row(scalar_t* out, int64_t channels, const CorrelationGeometry& g, int64_t b,
+                         int64_t y, Op&& op) {
+  scalar_t* rows = out + b * channels * g.plane() + y * g.width;
+  for (int64_t c = 0; c < channels; ++c) op(rows + c * g.plane());
 }
 
-// Divides the rows (b, y) of every term's output by its channel count.
 template <typename scalar_t>
-void normalise_output_rows(const GradientTerm<scalar_t>* terms, int64_t count,
+void zero_output_row(scalar_t* out, int64_t channels, const CorrelationGeometry& g, int64_t b,
+                     int64_t y) {
+  for_each_output_row(out, channels, g, b, y,
+                      [&](scalar_t* row) { std::fill(row, row + g.width, scalar_t(0)); });
+}
+
+// Divides row (b, y) of `out` by the channel count of the correlation it is the gradient of.
+template <typename scalar_t>
+void normalise_output_row(scalar_t* out, int64_t channels, const CorrelationGeometry& g, int64_t b,
+                          int64_t y) {
+  const scalar_t norm = scalar_t(std::max<int64_t>(channels, 1));
+  for_each_output_row(out, channels, g, b, y, [&](scalar_t* row) {
+    for (int64_t x = 0; x < g.width; ++x) row[x] /= norm;
+  });
+}
+
+// Adds to row (b, y) of each of the `channels` planes of `out` sum_j a[j][x] *
+// other[c][x + offset[j]], `other` being padded rows (PaddedRows::rows), kChannelBlock channels at
+// a time.
+template <typename scalar_t>
+void accumulate_output_row(scalar_t* out, int64_t channels, const scalar_t* const* a,
+                           const scalar_t* other, const int64_t* offset,
                            const CorrelationGeometry& g, int64_t b, int64_t y) {
-  for (int64_t t = 0; t < count; ++t) {
-    const int64_t C = terms[t].channels;
-    const scalar_t norm = scalar_t(std::max<int64_t>(C, 1));
-    scalar_t* out = terms[t].out + b * C * g.plane() + y * g.width;
-    for (int64_t c = 0; c < C; ++c) {
-      scalar_t* dst = out + c * g.plane();
-      for (int64_t x = 0; x < g.width; ++x) dst[x] /= norm;
-    }
-  }
-}
-
-// Adds to the rows `out_row` (b, row) of term t's output sum_j a[j][x] * other[c, other_row,
-// x + offset[j]] for every channel c, kChannelBlock channels at a time through zero-padded
-// copies of the other operand's rows (zeros where other_row is null).
-template <typename scalar_t>
-void accumulate_term(const GradientTerm<scalar_t>& term, const scalar_t* const* a,
-                     const scalar_t* other_row, scalar_t* out_row, const int64_t* offset,
-                     scalar_t* padded, const CorrelationGeometry& g) {
-  const int64_t C = term.channels, PW = g.padded_width();
-  for (int64_t c0 = 0; c0 < C; c0 += kChannelBlock) {
-    const int64_t n = std::min(kChannelBlock, C - c0);
+  const int64_t PW = g.padded_width();
+  scalar_t* out_row = out + b * channels * g.plane() + y * g.width;
+  for (int64_t c0 = 0; c0 < channels; c0 += kChannelBlock) {
+    const int64_t n = std::min(kChannelBlock, channels - c0);
     scalar_t* dst[kChannelBlock];
     const scalar_t* rows[kChannelBlock];
     for (int64_t k = 0; k < n; ++k) {
-      const int64_t c = c0 + k;
-      fill_padded_row(padded + k * PW, other_row != nullptr ? other_row + c * g.plane() : nullptr,
-                      g);
-      dst[k] = out_row + c * g.plane();
-      rows[k] = padded + k * PW;
+      dst[k] = out_row + (c0 + k) * g.plane();
+      rows[k] = other + (c0 + k) * PW;
     }
     accumulate_channels(dst, a, rows, offset, g.size(), g.width, n);
   }
 }
 
-// The multiply-adds of one output row, for row_grain.
+// The multiply-adds of one row of grad, for row_grain.
 template <typename scalar_t>
 int64_t gradient_work(const GradientTerm<scalar_t>* terms, int64_t count,
                       const CorrelationGeometry& g) {
   int64_t channels = 0;
-  for (int64_t t = 0; t < count; ++t) channels += terms[t].channels + terms[t].recomputed.channels;
+  for (int64_t t = 0; t < count; ++t) {
+    channels += 2 * terms[t].channels + terms[t].recomputed.channels;
+  }
   return std::max<int64_t>(1, g.size() * g.size() * channels * g.width);
 }
 
-// grad_f1[b, c, y, x] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f2[b, c, y + dy_i, x + dx_j]
-// for each of the `count` terms (term.other = f2, term.out = grad_f1, the term's weight
-// multiplying grad element-wise as it is read: the gradient of sum(grad * weight * out) without
-// forming grad * weight). Each task reads its rows of grad once for all the terms.
+// Per-task state of correlation_gradients_kernel. For each term: its weighted gradient rows of the
+// current (row, displacement row), zero-padded (the second operand's gradient reads them shifted),
+// the rows that recompute its weight, and padded copies of its operands' rows.
 template <typename scalar_t>
-void correlation_grad_f1_kernel(const scalar_t* grad, const GradientTerm<scalar_t>* terms,
-                                int64_t count, const CorrelationGeometry& g) {
-  const int64_t D = g.size(), W = g.width, H = g.height;
-  std::vector<int64_t> b_offset(D);
-  for (int64_t j = 0; j < D; ++j) b_offset[j] = g.column_offset(j);
+class GradientSweep {
+ public:
+  GradientSweep(const GradientTerm<scalar_t>* terms, int64_t count, const CorrelationGeometry& g)
+      : terms_(terms),
+        count_(count),
+        g_(g),
+        products_(count * g.size() * product_stride(g) + kAlignment, scalar_t(0)),
+        first_a_(count * g.size()),
+        second_a_(count * g.size()),
+        first_offset_(g.size()),
+        second_offset_(g.size()) {
+    const int64_t D = g.size(), R = g.reach();
+    // Row y + dy_i of `second` pairs with row y of `first`: x + dx_j sits at padded index
+    // column_offset(j) + x; x = x2 - dx_j at padded index 2R - column_offset(j) + x2.
+    for (int64_t j = 0; j < D; ++j) {
+      second_offset_[j] = g.column_offset(j);
+      first_offset_[j] = 2 * R - g.column_offset(j);
+    }
+    for (int64_t t = 0; t < count; ++t) {
+      for (int64_t j = 0; j < D; ++j) {
+        const scalar_t* product = product_row(t * D + j);
+        first_a_[t * D + j] = product + R;
+        second_a_[t * D + j] = product + first_offset_[j];
+      }
+      recomputed_.emplace_back(terms[t].recomputed, g);
+      const int64_t span = 2 * R + 1;  // the rows y + dy_i of one sweep position, all distinct
+      first_rows_.emplace_back(terms[t].first, terms[t].channels, 1, g);
+      second_rows_.emplace_back(terms[t].second, terms[t].channels, span, g);
+    }
+  }
+
+  // Rows [y0, y1) of sample b of every term's two gradients. Gradient row (b, i*D + j, y) feeds
+  // row y of grad_first and row y + dy_i of grad_second; so the sweep also reads the rows of grad
+  // up to reach beyond [y0, y1) (their grad_first rows belong to the neighbouring task), and runs
+  // from the bottom row up, which gives every grad_second row its displacement rows in ascending
+  // order: the fixed order of the sums, whatever the split into tasks.
+  void run(const scalar_t* grad, int64_t b, int64_t y0, int64_t y1) {
+    const int64_t D = g_.size(), H = g_.height, dp = g_.dilation_patch;
+    const int64_t lo = std::max<int64_t>(0, y0 - g_.reach());
+    const int64_t hi = std::min<int64_t>(H, y1 + g_.reach());
+    for (int64_t y = hi - 1; y >= lo; --y) {
+      const bool owns_first = y >= y0 && y < y1;
+      if (owns_first) {
+        for_each_term([&](const auto& term, int64_t) {
+          zero_output_row(term.grad_first, term.channels, g_, b, y);
+        });
+      }
+      set_first_rows(b, y);
+      for (int64_t i = 0; i < D; ++i) {
+        const int64_t y2 = y + g_.row_shift(i);
+        const bool owns_second = y2 >= y0 && y2 < y1;
+        if (!owns_first && !owns_second) continue;
+        set_second_rows(b, y2);
+        weigh(grad, b, i, y);
+        // The first and last displacement rows of grad_second row y2 with y = y2 - dy_i inside.
+        const bool opens = i == 0 || y + dp >= H, closes = i == D - 1 || y - dp < 0;
+        for_each_term([&](const auto& term, int64_t t) {
+          if (owns_first) {
+            accumulate_output_row(term.grad_first, term.channels, first_a_.data() + t * D,
+                                  second_rows_[t].rows(b, y2, i), second_offset_.data(), g_, b, y);
+          }
+          if (!owns_second) return;
+          if (opens) zero_output_row(term.grad_second, term.channels, g_, b, y2);
+          accumulate_output_row(term.grad_second, term.channels, second_a_.data() + t * D,
+                                first_rows_[t].rows(b, y, 0), first_offset_.data(), g_, b, y2);
+          if (closes) normalise_output_row(term.grad_second, term.channels, g_, b, y2);
+        });
+      }
+      if (owns_first) {
+        for_each_term([&](const auto& term, int64_t) {
+          normalise_output_row(term.grad_first, term.channels, g_, b, y);
+        });
+      }
+    }
+  }
+
+ private:
+  template <typename Body>
+  void for_each_term(Body&& body) {
+    for (int64_t t = 0; t < count_; ++t) body(terms_[t], t);
+  }
+
+  // The rows of `first` (row y) and `second` (row y2) of every recomputed weight.
+  void set_first_rows(int64_t b, int64_t y) {
+    for (auto& rows : recomputed_) {
+      if (rows.active()) rows.set_first_row(b, y);
+    }
+  }
+  void set_second_rows(int64_t b, int64_t y2) {
+    for (auto& rows : recomputed_) {
+      if (rows.active()) rows.set_second_row(b, y2);
+    }
+  }
+
+  // Product row (t, j) = gradient row (b, i*D + j, y) times term t's weight at the same place (a
+  // copy of the gradient row when the term has none), at offset reach of its padded row. Each
+  // gradient row is read once for all the terms.
+  void weigh(const scalar_t* grad, int64_t b, int64_t i, int64_t y) {
+    const int64_t D = g_.size(), W = g_.width, R = g_.reach();
+    for (int64_t j = 0; j < D; ++j) {
+      const scalar_t* gj = grad + grad_layout_.offset(b, i * D + j, y);
+      const int64_t weight_at = weight_layout_.offset(b, i * D + j, y);
+      for (int64_t t = 0; t < count_; ++t) {
+        const scalar_t* w = terms_[t].weight != nullptr ? terms_[t].weight + weight_at
+                            : recomputed_[t].active()   ? recomputed_[t].column(j)
+                                                        : nullptr;
+        scalar_t* product = product_row(t * D + j) + R;
+        if (w != nullptr) {
+          for (int64_t x = 0; x < W; ++x) product[x] = gj[x] * w[x];
+        } else {
+          std::copy(gj, gj + W, product);
+        }
+      }
+    }
+  }
+
+  const GradientTerm<scalar_t>* terms_;
+  int64_t count_;
+  const CorrelationGeometry& g_;
+  const CostLayout grad_layout_ = CostLayout::planes(g_), weight_layout_ = CostLayout::rows(g_);
+  // Product rows start so that their W entries (at offset reach) are 64-byte aligned: weigh()
+  // then writes whole cache lines, instead of splitting every vector store across two.
+  static constexpr int64_t kAlignment = 64 / sizeof(scalar_t);
+  static int64_t product_stride(const CorrelationGeometry& g) {
+    return (g.padded_width() + 2 * kAlignment - 1) / kAlignment * kAlignment;
+  }
+  scalar_t* product_row(int64_t r) {
+    const auto base = reinterpret_cast<std::uintptr_t>(products_.data());
+    scalar_t* aligned = products_.data() + ((64 - base % 64) % 64) / sizeof(scalar_t);
+    const int64_t shift = (kAlignment - g_.reach() % kAlignment) % kAlignment;
+    return aligned + r * product_stride(g_) + shift;
+  }
+
+  std::vector<scalar_t> products_;
+  std::vector<const scalar_t*> first_a_, second_a_;
+  std::vector<int64_t> first_offset_, second_offset_;
+  std::vector<RecomputedRows<scalar_t>> recomputed_;
+  std::vector<PaddedRows<scalar_t>> first_rows_, second_rows_;
+};
+
+// Both gradients of sum(grad * weight * corr(first, second)) for each of the `count` terms, the
+// weight multiplying grad element-wise as it is read (no grad * weight tensor):
+//   grad_first[b, c, y, x]    = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * second[b, c, y+dy_i, x+dx_j]
+//   grad_second[b, c, y2, x2] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * first[b, c, y, x]
+// with (y, x) = (y2 - dy_i, x2 - dx_j) inside the image. One pass over grad for both gradients
+// and all the terms; each task owns whole rows of every output (GradientSweep::run).
+template <typename scalar_t>
+void correlation_gradients_kernel(const scalar_t* grad, const GradientTerm<scalar_t>* terms,
+                                  int64_t count, const CorrelationGeometry& g) {
+  const int64_t H = g.height;
   at::parallel_for(0, g.batch * H, row_grain(gradient_work(terms, count, g)),
                    [&](int64_t begin, int64_t end) {
-                     WeightedRows<scalar_t> weighted(terms, count, g, W);
-                     std::vector<scalar_t> padded(kChannelBlock * g.padded_width(), scalar_t(0));
-                     for (int64_t row = begin; row < end; ++row) {
-                       const int64_t b = row / H, y = row % H;
-                       const int64_t row_offset = b * D * D * g.plane() + y * W;
-                       zero_output_rows(terms, count, g, b, y);
-                       weighted.set_first_rows(b, y);
-                       for (int64_t i = 0; i < D; ++i) {
-                         const int64_t y2 = y + g.row_shift(i);
-                         const bool inside = y2 >= 0 && y2 < H;
-                         weighted.set_second_rows(b, y2);
-                         weighted.weigh(grad, row_offset + i * D * g.plane(), 0);
-                         for (int64_t t = 0; t < count; ++t) {
-                           const auto& term = terms[t];
-                           const int64_t C = term.channels;
-                           const scalar_t* other_row =
-                               inside ? term.other + b * C * g.plane() + y2 * W : nullptr;
-                           accumulate_term(term, weighted.a.data() + t * D, other_row,
-                                           term.out + b * C * g.plane() + y * W, b_offset.data(),
-                                           padded.data(), g);
-                         }
-                       }
-                       normalise_output_rows(terms, count, g, b, y);
+                     GradientSweep<scalar_t> sweep(terms, count, g);
+                     for (int64_t row = begin; row < end;) {
+                       const int64_t b = row / H, y0 = row % H;
+                       const int64_t y1 = std::min(H, y0 + (end - row));
+                       sweep.run(grad, b, y0, y1);
+                       row += y1 - y0;
                      }
                    });
-}
-
-// grad_f2[b, c, y2, x2] = (1/C) sum_{i,j} grad[b, i*D+j, y, x] * f1[b, c, y, x]
-// with (y, x) = (y2 - dy_i, x2 - dx_j) inside the image, for each term (term.other = f1,
-// term.out = grad_f2, the weight as in correlation_grad_f1_kernel). Gathered per output row of
-// grad_f2; each task reads the grad rows it needs once for all the terms.
-template <typename scalar_t>
-void correlation_grad_f2_kernel(const scalar_t* grad, const GradientTerm<scalar_t>* terms,
-                                int64_t count, const CorrelationGeometry& g) {
-  const int64_t D = g.size(), W = g.width, H = g.height;
-  const int64_t PW = g.padded_width(), R = g.reach();
-  // x = x2 - dx_j sits at padded index R + x = x2 + (2R - column_offset(j)).
-  std::vector<int64_t> offset(D);
-  for (int64_t j = 0; j < D; ++j) offset[j] = 2 * R - g.column_offset(j);
-  at::parallel_for(
-      0, g.batch * H, row_grain(gradient_work(terms, count, g)), [&](int64_t begin, int64_t end) {
-        // Product rows are padded: the gather reads them at x2 + offset[j].
-        WeightedRows<scalar_t> weighted(terms, count, g, PW);
-        std::vector<scalar_t> padded(kChannelBlock * PW, scalar_t(0));
-        std::vector<const scalar_t*> a(count * D);
-        for (int64_t row = begin; row < end; ++row) {
-          const int64_t b = row / H, y2 = row % H;
-          zero_output_rows(terms, count, g, b, y2);
-          weighted.set_second_rows(b, y2);
-          for (int64_t i = 0; i < D; ++i) {
-            const int64_t y = y2 - g.row_shift(i);
-            if (y < 0 || y >= H) continue;
-            weighted.set_first_rows(b, y);
-            weighted.weigh(grad, b * D * D * g.plane() + i * D * g.plane() + y * W, R);
-            for (int64_t t = 0; t < count; ++t) {
-              for (int64_t j = 0; j < D; ++j) a[t * D + j] = weighted.a[t * D + j] + offset[j];
-            }
-            for (int64_t t = 0; t < count; ++t) {
-              const auto& term = terms[t];
-              const int64_t C = term.channels;
-              accumulate_term(term, a.data() + t * D, term.other + b * C * g.plane() + y * W,
-                              term.out + b * C * g.plane() + y2 * W, offset.data(), padded.data(),
-                              g);
-            }
-          }
-          normalise_output_rows(terms, count, g, b, y2);
-        }
-      });
 }
