@@ -9,7 +9,9 @@ returns for an input that needs none is dropped (None), so autograd never holds 
 
 The forward's inputs are saved only when some tensor input needs a gradient (``setup_context``
 runs whenever autograd records the op); ``saved_outputs`` also saves outputs the backward
-reads (the fused dual-head cost volume's feature factor).
+reads (the fused dual-head cost volume's feature factor). Those outputs are marked
+non-differentiable and gradients are not materialised: otherwise autograd would hand the
+backward a zero-filled gradient of each of them (a whole cost volume of zeros per call).
 """
 
 from __future__ import annotations
@@ -33,11 +35,16 @@ def register_autograd(
         needs = tuple(ctx.needs_input_grad[:num_tensors])
         ctx.needs = needs
         ctx.args = tuple(inputs[num_tensors:])
+        extra = tuple(output[i] for i in saved_outputs)
+        if extra:
+            ctx.mark_non_differentiable(*extra)
+            ctx.set_materialize_grads(False)
         if any(needs):
-            extra = tuple(output[i] for i in saved_outputs)
             ctx.save_for_backward(*inputs[:num_tensors], *extra)
 
     def backward_fn(ctx, grad, *_output_grads):
+        if grad is None:  # only with saved_outputs: the op's result took no part in the loss
+            return (None,) * (num_tensors + len(ctx.args))
         grads = backward(grad, tuple(ctx.saved_tensors), ctx.args, ctx.needs)
         kept = [g if need else None for g, need in zip(grads, ctx.needs, strict=True)]
         return (*kept, *([None] * len(ctx.args)))

@@ -137,6 +137,28 @@ def test_cpp_fused_op_saves_the_feature_cost_by_rows():
     torch.library.opcheck(ops.dual_head_correlation_forward, (f1, m1, f2, m2, 2, 1, True))
 
 
+@pytest.mark.skipif(not CPP_BUILT, reason="flowdepth_ops._C is not built")
+def test_cpp_fused_op_takes_no_gradient_for_the_saved_feature_cost():
+    """The saved feature cost is not differentiable, so the backward runs without autograd first
+    filling a cost volume of zeros as that output's gradient."""
+    f1, m1, f2, m2 = fused_inputs()
+    out, feature_cost = torch.ops.flowdepth_ops.dual_head_correlation_forward(
+        f1, m1, f2, m2, 2, 1, True
+    )
+    assert out.requires_grad and not feature_cost.requires_grad
+    grad = torch.randn_like(out)
+    with torch.profiler.profile() as profile:
+        out.backward(grad)
+    ran = {event.name for event in profile.events()}
+    assert "flowdepth_ops::dual_head_correlation_backward" in ran
+    assert not ran & {"aten::zeros", "aten::zero_", "aten::fill_"}, ran
+    expected = torch.autograd.grad(
+        reference.dual_head_correlation(f1, m1, f2, m2, 2), (f1, m1, f2, m2), grad
+    )
+    for tensor, expected_grad in zip((f1, m1, f2, m2), expected, strict=True):
+        torch.testing.assert_close(tensor.grad, expected_grad)
+
+
 def test_warp_correlation_equals_composition(backend):
     f1, f2 = make((2, 4, 6, 8), seed=1), make((2, 4, 6, 8), seed=2)
     flow = make((2, 2, 6, 8), seed=3, scale=2.0)
