@@ -159,6 +159,24 @@ def test_cpp_fused_op_takes_no_gradient_for_the_saved_feature_cost():
         torch.testing.assert_close(tensor.grad, expected_grad)
 
 
+def test_no_mask_heads_give_a_zero_cost_volume_and_zero_gradients(backend):
+    """With K = 0 heads the products have no channels: the cost volume is 0 everywhere, so no
+    gradient reaches the features either."""
+    f1, f2 = make((1, 3, 4, 5), seed=1), make((1, 3, 4, 5), seed=2)
+    m1, m2 = torch.rand(1, 0, 4, 5), torch.rand(1, 0, 4, 5)
+    assert_matches_reference(
+        flowdepth_ops.dual_head_correlation,
+        reference.dual_head_correlation,
+        (f1, m1, f2, m2),
+        (1, 1),
+    )
+    f1.requires_grad_(True)
+    out = flowdepth_ops.dual_head_correlation(f1, m1, f2, m2, 1)
+    (grad_f1,) = torch.autograd.grad(out, f1, torch.randn_like(out))
+    assert torch.equal(out, torch.zeros_like(out))
+    assert torch.equal(grad_f1, torch.zeros_like(grad_f1))
+
+
 def test_warp_correlation_equals_composition(backend):
     f1, f2 = make((2, 4, 6, 8), seed=1), make((2, 4, 6, 8), seed=2)
     flow = make((2, 2, 6, 8), seed=3, scale=2.0)

@@ -221,7 +221,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> dual_head_correlation
   const auto go = grad_output.contiguous();
   AT_DISPATCH_FLOATING_TYPES(f1.scalar_type(), "dual_head_correlation_backward_cpu", [&] {
     const RecomputedCost<scalar_t> by_mask{ma.const_data_ptr<scalar_t>(),
-                                           mb.const_data_ptr<scalar_t>(), gm.channels};
+                                           mb.const_data_ptr<scalar_t>(), gm.channels, true};
     const GradientTerm<scalar_t> terms[] = {
         {nullptr, a.const_data_ptr<scalar_t>(), b.const_data_ptr<scalar_t>(),
          grad_f1.mutable_data_ptr<scalar_t>(), grad_f2.mutable_data_ptr<scalar_t>(), gf.channels,

@@ -42,12 +42,15 @@ struct CostLayout {
 // A cost volume the gradient kernels recompute row by row instead of reading a saved tensor:
 // corr(first, second)[b, i*D + j, y, x] = (1/channels) sum_k first[b, k, y, x] *
 // second[b, k, y + dy_i, x + dx_j]. Worth it for few channels (the dual-head masks, K = 2), where
-// a saved volume would cost more memory traffic than the multiply-adds it spares.
+// a saved volume would cost more memory traffic than the multiply-adds it spares. `used` says
+// whether a term has one: with zero channels (no mask heads) the operands' pointers may be null
+// and the cost is 0, which must still weigh the gradient.
 template <typename scalar_t>
 struct RecomputedCost {
   const scalar_t* first = nullptr;
   const scalar_t* second = nullptr;
   int64_t channels = 0;
+  bool used = false;
 };
 
 // One term of the correlation gradients: the gradients of sum(grad * weight * corr(first,

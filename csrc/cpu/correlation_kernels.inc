@@ -386,7 +386,7 @@ class RecomputedRows {
         row_(g.width),
         scale_(scalar_t(1) / scalar_t(std::max<int64_t>(cost.channels, 1))) {}
 
-  bool active() const { return cost_.first != nullptr; }
+  bool active() const { return cost_.used; }
 
   void set_first_row(int64_t b, int64_t y) {
     for (int64_t k = 0; k < cost_.channels; ++k) {
