@@ -64,6 +64,15 @@ def test_displacement_larger_than_image(backend, shape, max_displacement, dilati
     check(shape, max_displacement, dilation_patch)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("width", [1, 3, 4, 6, 7, 12, 15, 24, 31, 40, 48, 63])
+def test_widths_ending_in_every_tail_vector(backend, dtype, width):
+    """The gradient kernels take a row in pairs of full lane vectors, then its tail in one vector
+    of each halving width down to 16 bytes, then scalars: these widths end in every mix of them
+    for float32 and float64 at 16-, 32- and 64-byte vectors."""
+    check((2, 5, 3, width), 2, dtype=dtype, seed=width)
+
+
 @pytest.mark.parametrize("dilation_patch", [1, 2])
 def test_rows_too_wide_for_the_kernels_row_caches(backend, dilation_patch):
     """160 channels of 900 columns: the nine (or seventeen, dilated) padded f2 rows one output

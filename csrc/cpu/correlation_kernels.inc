@@ -314,6 +314,46 @@ void fill_padded_row(scalar_t* padded, const scalar_t* row, const CorrelationGeo
   }
 }
 
+// accumulate_channel_block on one vector of VB bytes of x per channel, at x0: the row's tail
+// after its pairs of full vectors, in halving widths, so a row whose width is not a multiple of
+// two vectors (the PWC-Net levels at 192x640 and below: W = 80, 40, 20, 10, ...) stays
+// vectorised down to 16 bytes. Each x gets the same operations in the same order at any width.
+template <int N, int VB, typename scalar_t>
+inline void accumulate_tail_vector(scalar_t* const* dst, const scalar_t* const* a,
+                                   const scalar_t* const* b, const int64_t* b_offset, int64_t D,
+                                   int64_t x0) {
+  typedef scalar_t V __attribute__((vector_size(VB)));
+  V s[N];
+  for (int k = 0; k < N; ++k) std::memcpy(&s[k], dst[k] + x0, VB);
+  for (int64_t j = 0; j < D; ++j) {
+    V av;
+    std::memcpy(&av, a[j] + x0, VB);
+    for (int k = 0; k < N; ++k) {
+      V bv;
+      std::memcpy(&bv, b[k] + b_offset[j] + x0, VB);
+      s[k] += av * bv;
+    }
+  }
+  for (int k = 0; k < N; ++k) std::memcpy(dst[k] + x0, &s[k], VB);
+}
+
+// The tail of a row from x0 to W in vectors of VB, VB/2, ... bytes (at most one of each, as what
+// is left after the pairs of full vectors is shorter than two); returns where it stopped.
+template <int N, int VB, typename scalar_t>
+inline int64_t accumulate_tail(scalar_t* const* dst, const scalar_t* const* a,
+                               const scalar_t* const* b, const int64_t* b_offset, int64_t D,
+                               int64_t x0, int64_t W) {
+  constexpr int64_t lanes = VB / int64_t(sizeof(scalar_t));
+  if constexpr (VB >= 16 && lanes >= 2) {
+    if (x0 + lanes <= W) {
+      accumulate_tail_vector<N, VB>(dst, a, b, b_offset, D, x0);
+      x0 += lanes;
+    }
+    return accumulate_tail<N, VB / 2>(dst, a, b, b_offset, D, x0, W);
+  }
+  return x0;
+}
+
 // dst[k][x] += sum_{j < D} a[j][x] * b[k][x + b_offset[j]] for the N channels k and x in
 // [0, W): one load of a[j][x] feeds all the channels, and two lane vectors of x per channel stay
 // in registers across the D terms (j ascending: a fixed summation order, whatever N).
@@ -344,6 +384,7 @@ inline void accumulate_channel_block(scalar_t* const* dst, const scalar_t* const
       store_lanes(dst[k] + x0 + L, s[k][1]);
     }
   }
+  x0 = accumulate_tail<N, kVectorBytes>(dst, a, b, b_offset, D, x0, W);
   for (int64_t x = x0; x < W; ++x) {
     for (int k = 0; k < N; ++k) {
       scalar_t sum = dst[k][x];
