@@ -19,6 +19,9 @@ struct CorrelationGeometry {
     return reach() + (j - max_displacement) * dilation_patch;
   }
   int64_t row_shift(int64_t i) const { return (i - max_displacement) * dilation_patch; }
+  // A key unique per (sample b, row y) for y in [-reach, height + reach), consecutive in y: the
+  // row caches' slot keys.
+  int64_t row_key(int64_t b, int64_t y) const { return b * (height + 2 * reach()) + y + reach(); }
 };
 
 // Where a cost volume keeps entry (b, i*D + j, y, x): the NCHW tensor (B, D*D, H, W) the ops

@@ -158,7 +158,7 @@ class RowCorrelator {
 
   // Makes (b, y) the current output row: its f1 row and the D f2 rows it is correlated with.
   void prepare(const scalar_t* f1, const scalar_t* f2, int64_t b, int64_t y) {
-    const int64_t C = g_.channels, W = g_.width, R = g_.reach();
+    const int64_t C = g_.channels, W = g_.width;
     const scalar_t* f1b = f1 + (b * C) * g_.plane() + y * W;
     for (int64_t c = 0; c < C; ++c) {
       for (int64_t q = 0; q < chunks_; ++q) {
@@ -168,7 +168,7 @@ class RowCorrelator {
     }
     for (int64_t i = 0; i < g_.size(); ++i) {
       const int64_t y2 = y + g_.row_shift(i);
-      const int64_t key = b * (g_.height + 2 * R) + y2 + R;  // unique per (b, y2), y2 >= -R
+      const int64_t key = g_.row_key(b, y2);
       const int64_t slot = reuse_rows_ ? key % slots_ : i;
       acc_t* dst = f2_.data() + slot * chunks_ * f2_chunk_size_;
       if (slot_key_[slot] != key) {
@@ -413,61 +413,6 @@ inline void accumulate_channels(scalar_t* const* dst, const scalar_t* const* a,
   }
 }
 
-// The rows of a RecomputedCost a gradient kernel needs at one time: K rows of `first` (at the
-// row whose gradient entries are read) and K zero-padded rows of `second` (at that row shifted
-// by the displacement row), from which column(j) forms one row of the cost volume.
-template <typename scalar_t>
-class RecomputedRows {
- public:
-  RecomputedRows(const RecomputedCost<scalar_t>& cost, const CorrelationGeometry& g)
-      : cost_(cost),
-        g_(g),
-        first_(cost.channels),
-        second_(cost.channels * g.padded_width(), scalar_t(0)),
-        row_(g.width),
-        scale_(scalar_t(1) / scalar_t(std::max<int64_t>(cost.channels, 1))) {}
-
-  bool active() const { return cost_.used; }
-
-  void set_first_row(int64_t b, int64_t y) {
-    for (int64_t k = 0; k < cost_.channels; ++k) {
-      first_[k] = cost_.first + (b * cost_.channels + k) * g_.plane() + y * g_.width;
-    }
-  }
-
-  // Row y2 of `second`, zeros when it lies outside the image.
-  void set_second_row(int64_t b, int64_t y2) {
-    const bool inside = y2 >= 0 && y2 < g_.height;
-    for (int64_t k = 0; k < cost_.channels; ++k) {
-      const scalar_t* src =
-          inside ? cost_.second + (b * cost_.channels + k) * g_.plane() + y2 * g_.width : nullptr;
-      fill_padded_row(second_.data() + k * g_.padded_width(), src, g_);
-    }
-  }
-
-  // cost[x] = (1/K) sum_k first[k][x] * second[k][x + dx_j], k ascending (the order of the
-  // forward kernel's channel loop), for the current rows.
-  const scalar_t* column(int64_t j) {
-    const int64_t W = g_.width, offset = g_.column_offset(j);
-    scalar_t* cost = row_.data();
-    std::fill(cost, cost + W, scalar_t(0));
-    for (int64_t k = 0; k < cost_.channels; ++k) {
-      const scalar_t* a = first_[k];
-      const scalar_t* s = second_.data() + k * g_.padded_width() + offset;
-      for (int64_t x = 0; x < W; ++x) cost[x] += a[x] * s[x];
-    }
-    for (int64_t x = 0; x < W; ++x) cost[x] *= scale_;
-    return cost;
-  }
-
- private:
-  RecomputedCost<scalar_t> cost_;
-  const CorrelationGeometry& g_;
-  std::vector<const scalar_t*> first_;
-  std::vector<scalar_t> second_, row_;
-  scalar_t scale_;
-};
-
 // Zero-padded copies of one operand's rows: all `channels` planes of row y of sample b, each plane
 // a row of padded_width entries with the W samples at offset reach. The copies live in a ring of
 // slots keyed by (b, y), so a row the gradient sweep reads at several positions is copied once;
@@ -488,8 +433,8 @@ class PaddedRows {
 
   // The padded rows (b, y), y in [-reach, height + reach); `hint` < the number of displacement
   // rows names the slot when the ring does not fit.
-  const scalar_t* rows(int64_t b, int64_t y, int64_t hint) {
-    const int64_t key = b * (g_.height + 2 * g_.reach()) + y + g_.reach();
+  const scalar_t* rows(int64_t b, int64_t y, int64_t hint = 0) {
+    const int64_t key = g_.row_key(b, y);
     const int64_t slot = keyed_ ? key % slots_ : hint % slots_;
     scalar_t* dst = rows_.data() + slot * channels_ * g_.padded_width();
     if (slot_key_[slot] != key) {
@@ -512,6 +457,57 @@ class PaddedRows {
   int64_t slots_ = 1;
   std::vector<scalar_t> rows_;
   std::vector<int64_t> slot_key_;
+};
+
+// The rows of a RecomputedCost a gradient kernel needs at one time: K rows of `first` (at the
+// row whose gradient entries are read) and K zero-padded rows of `second` (at that row shifted
+// by the displacement row, kept in a PaddedRows ring), from which column(j) forms one row of the
+// cost volume.
+template <typename scalar_t>
+class RecomputedRows {
+ public:
+  RecomputedRows(const RecomputedCost<scalar_t>& cost, const CorrelationGeometry& g)
+      : cost_(cost),
+        g_(g),
+        first_(cost.channels),
+        second_(cost.second, cost.channels, 2 * g.reach() + 1, g),
+        row_(g.width),
+        scale_(scalar_t(1) / scalar_t(std::max<int64_t>(cost.channels, 1))) {}
+
+  bool active() const { return cost_.used; }
+
+  void set_first_row(int64_t b, int64_t y) {
+    for (int64_t k = 0; k < cost_.channels; ++k) {
+      first_[k] = cost_.first + (b * cost_.channels + k) * g_.plane() + y * g_.width;
+    }
+  }
+
+  // Row y2 of `second`, zeros when it lies outside the image.
+  void set_second_row(int64_t b, int64_t y2) { second_row_ = second_.rows(b, y2); }
+
+  // cost[x] = (1/K) sum_k first[k][x] * second[k][x + dx_j], k ascending (the order of the
+  // forward kernel's channel loop), for the current rows.
+  const scalar_t* column(int64_t j) {
+    const int64_t W = g_.width, offset = g_.column_offset(j);
+    scalar_t* cost = row_.data();
+    std::fill(cost, cost + W, scalar_t(0));
+    for (int64_t k = 0; k < cost_.channels; ++k) {
+      const scalar_t* a = first_[k];
+      const scalar_t* s = second_row_ + k * g_.padded_width() + offset;
+      for (int64_t x = 0; x < W; ++x) cost[x] += a[x] * s[x];
+    }
+    for (int64_t x = 0; x < W; ++x) cost[x] *= scale_;
+    return cost;
+  }
+
+ private:
+  RecomputedCost<scalar_t> cost_;
+  const CorrelationGeometry& g_;
+  std::vector<const scalar_t*> first_;
+  PaddedRows<scalar_t> second_;
+  const scalar_t* second_row_ = nullptr;
+  std::vector<scalar_t> row_;
+  scalar_t scale_;
 };
 
 // Applies `op` to the W entries of row (b, y) of each of the `channels` planes of `out`.
@@ -593,6 +589,7 @@ class GradientSweep {
       second_offset_[j] = g.column_offset(j);
       first_offset_[j] = 2 * R - g.column_offset(j);
     }
+    const int64_t span = 2 * R + 1;  // the rows y + dy_i of one sweep position, all distinct
     for (int64_t t = 0; t < count; ++t) {
       for (int64_t j = 0; j < D; ++j) {
         const scalar_t* product = product_row(t * D + j);
@@ -600,7 +597,6 @@ class GradientSweep {
         second_a_[t * D + j] = product + first_offset_[j];
       }
       recomputed_.emplace_back(terms[t].recomputed, g);
-      const int64_t span = 2 * R + 1;  // the rows y + dy_i of one sweep position, all distinct
       first_rows_.emplace_back(terms[t].first, terms[t].channels, 1, g);
       second_rows_.emplace_back(terms[t].second, terms[t].channels, span, g);
     }
@@ -639,7 +635,7 @@ class GradientSweep {
           if (!owns_second) return;
           if (opens) zero_output_row(term.grad_second, term.channels, g_, b, y2);
           accumulate_output_row(term.grad_second, term.channels, second_a_.data() + t * D,
-                                first_rows_[t].rows(b, y, 0), first_offset_.data(), g_, b, y2);
+                                first_rows_[t].rows(b, y), first_offset_.data(), g_, b, y2);
           if (closes) normalise_output_row(term.grad_second, term.channels, g_, b, y2);
         });
       }
