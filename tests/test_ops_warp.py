@@ -239,6 +239,64 @@ def test_cpp_backward_computes_only_the_gradients_asked_for(padding_mode):
     assert torch.equal(trained.grad, both[1])
 
 
+def bits(tensor: torch.Tensor) -> torch.Tensor:
+    """The tensor's bytes, every NaN made the same NaN (kernels may differ in a NaN's sign)."""
+    canonical = torch.where(tensor.isnan(), torch.full_like(tensor, float("nan")), tensor)
+    return canonical.contiguous().view(torch.uint8)
+
+
+def warp_with_nonfinite_inputs(shape, dtype, seed):
+    """x, flow and grad of ``shape`` with about 5 % NaN and Inf among x and the flow."""
+    b, _, h, w = shape
+    x = make(shape, dtype=torch.float64, seed=seed)
+    flow = make((b, 2, h, w), dtype=torch.float64, seed=seed + 1, scale=3.0)
+    pick = torch.rand(b, 2, h, w, generator=torch.Generator().manual_seed(seed + 2))
+    flow[pick < 0.03] = float("nan")
+    flow[(pick > 0.97) & (pick < 0.985)] = float("inf")
+    flow[pick > 0.985] = -float("inf")
+    x[torch.rand(shape, generator=torch.Generator().manual_seed(seed + 3)) < 0.02] = float("inf")
+    x[0, 0, 0, 0] = float("nan")
+    grad = make(shape, dtype=torch.float64, seed=seed + 4)
+    flow_dtype = torch.float32 if dtype == torch.bfloat16 else dtype
+    return x.to(dtype), flow.to(flow_dtype), grad.to(dtype)
+
+
+@pytest.mark.parametrize("isa", ISA_ORDER)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16], ids=str)
+def test_cpp_grouped_and_planar_warp_kernels_give_the_same_bits(isa, dtype, monkeypatch):
+    """The C++ warp runs grouped kernels (each block of 8 channels interleaved pixel by pixel)
+    from 8 channels up and planar ones below; FLOWDEPTH_OPS_WARP_LAYOUT forces either. Both do
+    the same arithmetic in the same order, so the forward and each gradient agree bit for bit:
+    whole and partial channel blocks, widths with and without a remainder of 8 columns, one
+    row or column, NaN and Inf in the image and the flow, both paddings, 1 and 2 threads, and
+    every kernel build."""
+    require_cpp()
+    ops = torch.ops.flowdepth_ops
+    monkeypatch.setenv("FLOWDEPTH_OPS_CPU_ISA", isa)
+    shapes = [(2, 8, 6, 16), (1, 19, 7, 37), (2, 3, 5, 9), (1, 16, 1, 24), (1, 9, 10, 1)]
+    threads = torch.get_num_threads()
+    try:
+        for index, shape in enumerate(shapes):
+            x, flow, grad = warp_with_nonfinite_inputs(shape, dtype, seed=20 + 5 * index)
+            for padding_mode in ("zeros", "border"):
+                results = {}
+                for layout in ("planes", "grouped"):
+                    monkeypatch.setenv("FLOWDEPTH_OPS_WARP_LAYOUT", layout)
+                    for n in (1, 2):
+                        torch.set_num_threads(n)
+                        out = ops.backward_warp_forward(x, flow, padding_mode)
+                        grads = ops.backward_warp_backward(
+                            grad, x, flow, padding_mode, [True, True]
+                        )
+                        results[layout, n] = [out, *grads]
+                first = results["planes", 1]
+                for key, got in results.items():
+                    for want, value in zip(first, got, strict=True):
+                        assert torch.equal(bits(value), bits(want)), (shape, padding_mode, key)
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("isa", ISA_ORDER)
 def test_every_warp_kernel_build_matches_reference(isa):
     """FLOWDEPTH_OPS_CPU_ISA caps the backward-warp kernel build (portable / AVX2 / AVX-512)

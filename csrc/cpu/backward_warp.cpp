@@ -7,11 +7,18 @@
 // to the flow (grid_sample itself can crash on NaN grids in border mode).
 //
 // Layout: each sample point becomes a compact Tap (top-left index, fractional parts, inside
-// bitmask); points whose four taps are all inside take a branch-free path. The forward works
-// row by row, one row of taps reused for every channel. The backward stores the taps of the
-// whole batch, then runs one task per (batch, block of channels): it scatters grad_x for its own
-// planes only and gathers those channels' share of grad_flow in the same pass, and the shares
-// are summed over blocks in block order, so results never depend on the thread count.
+// bitmask); points whose four taps are all inside take a branch-free path. Two kernel families
+// compute the same values operation for operation, so they give the same bits:
+// - planar (images, fewer than kWarpChannelBlock channels): the forward works row by row, one
+//   row of taps reused for every channel plane. The backward stores the taps of the whole batch,
+//   then runs one task per (batch, block of channels): it scatters grad_x for its own planes
+//   only and gathers those channels' share of grad_flow in the same pass, and the shares are
+//   summed over blocks in block order, so results never depend on the thread count.
+// - grouped (features): the same loops on each block of kWarpChannelBlock channels regrouped
+//   pixel by pixel, (H, W, block), so that one tap reads the block's channels as one vector
+//   instead of one scalar from each of their planes. The forward regroups one sample of x at a
+//   time; each backward task regroups its block of x, grad and grad_x. At the PWC-Net levels this
+//   takes the warp to 0.4-0.55x the planar kernels' time (benchmarks/README.md).
 //
 // bfloat16 images: the forward samples them at float32 points with float32 weights and sums,
 // rounding each output once; the backward runs the float32 kernels on float32 copies.
@@ -26,9 +33,12 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <limits>
 #include <memory>
 #include <string_view>
+#include <type_traits>
 #include <vector>
 
 #include "common.h"
@@ -54,6 +64,17 @@ void check_warp_args(const at::Tensor& x, const at::Tensor& flow) {
   TORCH_CHECK_VALUE(flow.size(1) == 2, "flow must have 2 channels (u, v), got shape ",
                     flow.sizes());
   check_same_batch_and_space(flow, "flow", x, "x");
+}
+
+// Whether the grouped kernels run: from kWarpChannelBlock channels up, where one tap's channels
+// fill a vector. Below that (images) the planar ones, which measured faster there
+// (benchmarks/README.md). FLOWDEPTH_OPS_WARP_LAYOUT=planes|grouped forces one; read on every
+// call, like FLOWDEPTH_OPS_CPU_ISA, for tests and comparisons.
+bool grouped_layout(int64_t channels) {
+  const char* requested = std::getenv("FLOWDEPTH_OPS_WARP_LAYOUT");
+  if (requested != nullptr && std::strcmp(requested, "planes") == 0) return false;
+  if (requested != nullptr && std::strcmp(requested, "grouped") == 0) return true;
+  return channels >= kWarpChannelBlock;
 }
 
 #define FLOWDEPTH_OPS_WARP_KERNELS_INCLUDED 1
@@ -93,9 +114,10 @@ at::Tensor backward_warp_forward_cpu(const at::Tensor& x, const at::Tensor& flow
   if (out.numel() == 0) return out;
   AT_DISPATCH_FLOATING_TYPES_AND(at::kBFloat16, x.scalar_type(), "backward_warp_forward_cpu", [&] {
     using flow_t = at::opmath_type<scalar_t>;
-    FLOWDEPTH_OPS_KERNEL(warp_forward_kernel<scalar_t>, xc.const_data_ptr<scalar_t>(),
-                         fc.const_data_ptr<flow_t>(), out.mutable_data_ptr<scalar_t>(), x.size(0),
-                         x.size(1), x.size(2), x.size(3), border);
+    FLOWDEPTH_OPS_KERNEL(warp_forward<scalar_t>, grouped_layout(x.size(1)),
+                         xc.const_data_ptr<scalar_t>(), fc.const_data_ptr<flow_t>(),
+                         out.mutable_data_ptr<scalar_t>(), x.size(0), x.size(1), x.size(2),
+                         x.size(3), border);
   });
   return out;
 }
@@ -131,8 +153,9 @@ std::tuple<at::Tensor, at::Tensor> backward_warp_backward_cpu(const at::Tensor& 
   auto partial = at::empty(
       {need_flow && blocks > 1 ? blocks : 0, fc.size(0), 2, fc.size(2), fc.size(3)}, fc.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "backward_warp_backward_cpu", [&] {
-    FLOWDEPTH_OPS_KERNEL(warp_backward<scalar_t>, go.const_data_ptr<scalar_t>(),
-                         xc.const_data_ptr<scalar_t>(), fc.const_data_ptr<scalar_t>(),
+    FLOWDEPTH_OPS_KERNEL(warp_backward<scalar_t>, grouped_layout(x.size(1)),
+                         go.const_data_ptr<scalar_t>(), xc.const_data_ptr<scalar_t>(),
+                         fc.const_data_ptr<scalar_t>(),
                          need_x ? grad_x.mutable_data_ptr<scalar_t>() : nullptr,
                          need_flow ? grad_flow.mutable_data_ptr<scalar_t>() : nullptr,
                          partial.mutable_data_ptr<scalar_t>(), x.size(0), x.size(1), x.size(2),

@@ -11,8 +11,10 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <memory>
+#include <type_traits>
 #include <vector>
 
 #include "common.h"
@@ -161,20 +163,200 @@ void warp_forward_kernel(const image_t* x, const at::opmath_type<image_t>* flow,
   });
 }
 
-// Gradients: the taps of the whole batch first, then one task per (b, block of kWarpChannelBlock
-// channels) visiting every pixel in a fixed order: it alone scatters into its grad_x planes
-// (race-free, deterministic) and gathers its channels' part of grad_flow, which a last pass
-// sums over blocks in block order. kWantX / kWantFlow drop the half nobody asked for (an image
-// warped by a trained flow needs no grad_x, a warp by a detached flow no grad_flow); the pass
-// that remains is the same code, so its values do not depend on the other.
-template <typename scalar_t, bool kWantX, bool kWantFlow>
-void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_t* flow,
-                          scalar_t* grad_x, scalar_t* grad_flow, scalar_t* partial, int64_t B,
-                          int64_t C, int64_t H, int64_t W, bool border) {
+// A GroupVec may be wider than the build's vectors (8 doubles in the AVX2 build); GCC then warns
+// that passing one by value has another ABI than in a wider build. Every function here is inline
+// in its build's namespace and never called across builds, so that does not matter.
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wpsabi"
+
+// The interleaved layout of kWarpChannelBlock (G) channels: (H, W, G), channel k of pixel p at
+// p * G + k, channels past the image's last one 0. One tap then reads G channels from one or two
+// cache lines instead of G planes, and the loop over them is one vector operation. The
+// arithmetic on each channel is the planar kernels', operation for operation, so both layouts
+// give the same bits.
+constexpr int64_t kGroup = kWarpChannelBlock;
+
+// The G channels of one pixel as one vector (GCC/Clang vector extension; element-wise IEEE
+// operations, so each lane rounds as the scalar code does). Loads and stores go through memcpy.
+template <typename T>
+struct Group {
+  typedef T vec __attribute__((vector_size(kGroup * sizeof(T))));
+};
+template <typename T>
+using GroupVec = typename Group<T>::vec;
+
+// The integer vector of GroupVec<T>'s shape, as __builtin_shuffle takes its lane indices.
+template <typename T>
+struct GroupIndex {
+  typedef std::conditional_t<sizeof(T) == 4, int32_t, int64_t> vec
+      __attribute__((vector_size(kGroup * sizeof(T))));
+};
+
+template <typename T>
+inline GroupVec<T> load_group(const T* p) {
+  GroupVec<T> v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+
+template <typename T>
+inline void store_group(T* p, const GroupVec<T>& v) {
+  std::memcpy(p, &v, sizeof(v));
+}
+
+// The G x G block rows[0..G) transposed in place: three rounds of interleaving row i with row
+// i + G/2 (the perfect shuffle; for G = 8, 2^3 rounds transpose). Pure data movement, no rounding.
+template <typename T>
+inline void transpose_group(GroupVec<T> rows[kGroup]) {
+  static_assert(kGroup == 8, "three interleaving rounds transpose 8 x 8");
+  for (int round = 0; round < 3; ++round) {
+    GroupVec<T> next[kGroup];
+    for (int i = 0; i < kGroup / 2; ++i) {
+      const GroupVec<T> a = rows[i], b = rows[i + kGroup / 2];
+#if defined(__clang__)
+      next[2 * i] = __builtin_shufflevector(a, b, 0, 8, 1, 9, 2, 10, 3, 11);
+      next[2 * i + 1] = __builtin_shufflevector(a, b, 4, 12, 5, 13, 6, 14, 7, 15);
+#else
+      using Index = typename GroupIndex<T>::vec;
+      next[2 * i] = __builtin_shuffle(a, b, Index{0, 8, 1, 9, 2, 10, 3, 11});
+      next[2 * i + 1] = __builtin_shuffle(a, b, Index{4, 12, 5, 13, 6, 14, 7, 15});
+#endif
+    }
+    for (int i = 0; i < kGroup; ++i) rows[i] = next[i];
+  }
+}
+
+// grouped[xi * G + k] = planes[k * plane + xi] for xi < W, k < channels (<= G), converted to
+// acc_t exactly (bfloat16 to float); 0 for the rest.
+template <typename T, typename acc_t>
+inline void group_row(const T* planes, int64_t plane, int64_t channels, int64_t W, acc_t* grouped) {
+  int64_t x0 = 0;
+  if (channels == kGroup) {
+    for (; x0 + kGroup <= W; x0 += kGroup) {
+      GroupVec<acc_t> rows[kGroup];
+      for (int k = 0; k < kGroup; ++k) {
+        if constexpr (std::is_same_v<T, acc_t>) {
+          rows[k] = load_group(planes + k * plane + x0);
+        } else {
+          for (int j = 0; j < kGroup; ++j) rows[k][j] = acc_t(planes[k * plane + x0 + j]);
+        }
+      }
+      transpose_group<acc_t>(rows);
+      for (int j = 0; j < kGroup; ++j) store_group(grouped + (x0 + j) * kGroup, rows[j]);
+    }
+  }
+  if (channels < kGroup) std::fill(grouped + x0 * kGroup, grouped + W * kGroup, acc_t(0));
+  for (int64_t k = 0; k < channels; ++k) {
+    const T* src = planes + k * plane;
+    for (int64_t xi = x0; xi < W; ++xi) grouped[xi * kGroup + k] = acc_t(src[xi]);
+  }
+}
+
+// planes[k * plane + xi] = grouped[xi * G + k] rounded to T, for xi < W, k < channels:
+// group_row undone.
+template <typename acc_t, typename T>
+inline void ungroup_row(const acc_t* grouped, int64_t channels, int64_t W, T* planes,
+                        int64_t plane) {
+  int64_t x0 = 0;
+  if (channels == kGroup) {
+    for (; x0 + kGroup <= W; x0 += kGroup) {
+      GroupVec<acc_t> rows[kGroup];
+      for (int j = 0; j < kGroup; ++j) rows[j] = load_group(grouped + (x0 + j) * kGroup);
+      transpose_group<acc_t>(rows);
+      for (int k = 0; k < kGroup; ++k) {
+        if constexpr (std::is_same_v<T, acc_t>) {
+          store_group(planes + k * plane + x0, rows[k]);
+        } else {
+          for (int j = 0; j < kGroup; ++j) planes[k * plane + x0 + j] = T(rows[k][j]);
+        }
+      }
+    }
+  }
+  for (int64_t k = 0; k < channels; ++k) {
+    T* dst = planes + k * plane;
+    for (int64_t xi = x0; xi < W; ++xi) dst[xi] = T(grouped[xi * kGroup + k]);
+  }
+}
+
+// One (H, W, G) image per block of G channels: sample b's channels of x regrouped, in acc_t.
+template <typename T, typename acc_t>
+void group_sample(const T* x, int64_t C, int64_t H, int64_t W, acc_t* grouped) {
+  const int64_t plane = H * W, blocks = (C + kGroup - 1) / kGroup;
+  at::parallel_for(0, blocks * H, row_grain(kGroup * W), [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t block = row / H, y = row % H;
+      const int64_t channels = std::min(kGroup, C - block * kGroup);
+      group_row(x + block * kGroup * plane + y * W, plane, channels, W,
+                grouped + (block * H + y) * W * kGroup);
+    }
+  });
+}
+
+// Row y of one block's warp, interleaved: out[xi * G + k] samples channel k at taps[xi].
+template <typename scalar_t>
+inline void warp_grouped_row(const scalar_t* src, const Tap<scalar_t>* taps,
+                             const scalar_t* weights, int64_t W, scalar_t* out) {
+  for (int64_t xi = 0; xi < W; ++xi) {
+    const auto& t = taps[xi];
+    const scalar_t* w = &weights[4 * xi];
+    scalar_t* o = out + xi * kGroup;
+    if ((t.flags & kAllInside) == kAllInside) {
+      const scalar_t* s00 = src + t.base * kGroup;
+      const scalar_t* s10 = s00 + W * kGroup;
+      store_group(o, w[0] * load_group(s00) + w[1] * load_group(s00 + kGroup) +
+                         w[2] * load_group(s10) + w[3] * load_group(s10 + kGroup));
+      continue;
+    }
+    const int64_t offset[4] = {0, 1, W, W + 1};
+    GroupVec<scalar_t> value{};
+    for (int tap = 0; tap < 4; ++tap) {
+      if (t.flags >> tap & 1) value += w[tap] * load_group(src + (t.base + offset[tap]) * kGroup);
+    }
+    if (t.flags & kNaN) value = GroupVec<scalar_t>{} + std::numeric_limits<scalar_t>::quiet_NaN();
+    store_group(o, value);
+  }
+}
+
+// warp_forward_kernel on x regrouped one sample at a time into (H, W, G) blocks (a temporary
+// of one sample's size); each output row's taps serve every block.
+template <typename image_t>
+void warp_forward_grouped_kernel(const image_t* x, const at::opmath_type<image_t>* flow,
+                                 image_t* out, int64_t B, int64_t C, int64_t H, int64_t W,
+                                 bool border) {
+  using scalar_t = at::opmath_type<image_t>;
+  const int64_t plane = H * W, blocks = (C + kGroup - 1) / kGroup;
+  std::unique_ptr<scalar_t[]> grouped(new scalar_t[blocks * plane * kGroup]);
+  for (int64_t b = 0; b < B; ++b) {
+    group_sample(x + b * C * plane, C, H, W, grouped.get());
+    at::parallel_for(0, H, row_grain(4 * C * W), [&](int64_t begin, int64_t end) {
+      std::vector<Tap<scalar_t>> taps(W);
+      std::vector<scalar_t> weights(4 * W);
+      std::vector<scalar_t> row_out(W * kGroup);
+      for (int64_t y = begin; y < end; ++y) {
+        const scalar_t* u = flow + b * 2 * plane + y * W;
+        const scalar_t* v = u + plane;
+        for (int64_t xi = 0; xi < W; ++xi) {
+          taps[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], scalar_t(y) + v[xi], H, W, border);
+          tap_weights(taps[xi], &weights[4 * xi]);
+        }
+        for (int64_t block = 0; block < blocks; ++block) {
+          warp_grouped_row(grouped.get() + block * plane * kGroup, taps.data(), weights.data(), W,
+                           row_out.data());
+          ungroup_row(row_out.data(), std::min(kGroup, C - block * kGroup), W,
+                      out + (b * C + block * kGroup) * plane + y * W, plane);
+        }
+      }
+    });
+  }
+}
+
+// The taps of every output pixel of the batch, (B, H, W), and, where `ahead` is not null, each
+// output row's next_source_row in ahead[b * H + y].
+template <typename scalar_t>
+std::unique_ptr<Tap<scalar_t>[]> batch_taps(const scalar_t* flow, int64_t B, int64_t H, int64_t W,
+                                            bool border, int64_t* ahead) {
   const int64_t plane = H * W;
-  const int64_t blocks = (C + kWarpChannelBlock - 1) / kWarpChannelBlock;
   std::unique_ptr<Tap<scalar_t>[]> taps(new Tap<scalar_t>[B * plane]);
-  std::vector<int64_t> ahead(B * H);  // next_source_row of each output row
   at::parallel_for(0, B * H, row_grain(16 * W), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / H, y = row % H;
@@ -187,9 +369,44 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
         bottom_py = std::fmax(bottom_py, py);
         trow[xi] = make_tap<scalar_t>(scalar_t(xi) + u[xi], py, H, W, border);
       }
-      ahead[row] = next_source_row(bottom_py, H);
+      if (ahead != nullptr) ahead[row] = next_source_row(bottom_py, H);
     }
   });
+  return taps;
+}
+
+// grad_flow = the blocks' partial sums (blocks, B, 2, H, W) added in block order.
+template <typename scalar_t>
+void sum_block_partials(scalar_t* grad_flow, const scalar_t* partial, int64_t B, int64_t H,
+                        int64_t W, int64_t blocks) {
+  const int64_t plane = H * W;
+  at::parallel_for(0, B * 2 * H, row_grain(blocks * W), [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {
+      scalar_t* dst = grad_flow + row * W;
+      const scalar_t* part = partial + row * W;
+      std::copy(part, part + W, dst);
+      for (int64_t block = 1; block < blocks; ++block) {
+        const scalar_t* p = part + block * B * 2 * plane;
+        for (int64_t xi = 0; xi < W; ++xi) dst[xi] += p[xi];
+      }
+    }
+  });
+}
+
+// Gradients: the taps of the whole batch first, then one task per (b, block of kWarpChannelBlock
+// channels) visiting every pixel in a fixed order: it alone scatters into its grad_x planes
+// (race-free, deterministic) and gathers its channels' part of grad_flow, which a last pass
+// sums over blocks in block order. kWantX / kWantFlow drop the half nobody asked for (an image
+// warped by a trained flow needs no grad_x, a warp by a detached flow no grad_flow); the pass
+// that remains is the same code, so its values do not depend on the other.
+template <typename scalar_t, bool kWantX, bool kWantFlow>
+void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_t* flow,
+                          scalar_t* grad_x, scalar_t* grad_flow, scalar_t* partial, int64_t B,
+                          int64_t C, int64_t H, int64_t W, bool border) {
+  const int64_t plane = H * W;
+  const int64_t blocks = (C + kWarpChannelBlock - 1) / kWarpChannelBlock;
+  std::vector<int64_t> ahead(B * H);  // next_source_row of each output row
+  const auto taps = batch_taps(flow, B, H, W, border, ahead.data());
   at::parallel_for(0, B * blocks, 1, [&](int64_t begin, int64_t end) {
     std::vector<scalar_t> acc_u(W), acc_v(W);
     for (int64_t task = begin; task < end; ++task) {
@@ -259,32 +476,130 @@ void warp_backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_
     }
   });
   if (!kWantFlow || blocks == 1) return;
-  at::parallel_for(0, B * 2 * H, row_grain(blocks * W), [&](int64_t begin, int64_t end) {
-    for (int64_t row = begin; row < end; ++row) {
-      scalar_t* dst = grad_flow + row * W;
-      const scalar_t* part = partial + row * W;
-      std::copy(part, part + W, dst);
-      for (int64_t block = 1; block < blocks; ++block) {
-        const scalar_t* p = part + block * B * 2 * plane;
-        for (int64_t xi = 0; xi < W; ++xi) dst[xi] += p[xi];
+  sum_block_partials(grad_flow, partial, B, H, W, blocks);
+}
+
+// warp_backward_kernel with each task's channels interleaved: the task regroups its block of x
+// (for grad_flow) into an (H, W, G) image, each grad row as it reaches it, and scatters grad_x
+// into an (H, W, G) sum that it ungroups into its planes at the end. Pixels, taps and channels
+// are visited in the planar kernel's order, so every sum is formed in the same order.
+template <typename scalar_t, bool kWantX, bool kWantFlow>
+void warp_backward_grouped_kernel(const scalar_t* grad, const scalar_t* x, const scalar_t* flow,
+                                  scalar_t* grad_x, scalar_t* grad_flow, scalar_t* partial,
+                                  int64_t B, int64_t C, int64_t H, int64_t W, bool border) {
+  const int64_t plane = H * W;
+  const int64_t blocks = (C + kGroup - 1) / kGroup;
+  const auto taps = batch_taps(flow, B, H, W, border, static_cast<int64_t*>(nullptr));
+  at::parallel_for(0, B * blocks, 1, [&](int64_t begin, int64_t end) {
+    std::vector<scalar_t> image(kWantFlow ? plane * kGroup : 0);
+    std::vector<scalar_t> sums(kWantX ? plane * kGroup : 0);
+    std::vector<scalar_t> grad_row(W * kGroup);
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t b = task / blocks, block = task % blocks;
+      const int64_t c_begin = block * kGroup;
+      const int64_t channels = std::min(kGroup, C - c_begin);
+      const scalar_t* x_planes = x + (b * C + c_begin) * plane;
+      const scalar_t* grad_planes = grad + (b * C + c_begin) * plane;
+      if constexpr (kWantFlow) {
+        for (int64_t y = 0; y < H; ++y) {
+          group_row(x_planes + y * W, plane, channels, W, image.data() + y * W * kGroup);
+        }
+      }
+      if constexpr (kWantX) std::fill(sums.begin(), sums.end(), scalar_t(0));
+      scalar_t* out_u = !kWantFlow    ? nullptr
+                        : blocks == 1 ? grad_flow + b * 2 * plane
+                                      : partial + (block * B + b) * 2 * plane;
+      for (int64_t y = 0; y < H; ++y) {
+        const Tap<scalar_t>* trow = taps.get() + b * plane + y * W;
+        group_row(grad_planes + y * W, plane, channels, W, grad_row.data());
+        for (int64_t xi = 0; xi < W; ++xi) {
+          const auto& t = trow[xi];
+          const uint32_t inside = t.flags & kAllInside;
+          scalar_t acc_u = 0, acc_v = 0;
+          if (inside != 0) {
+            using V = GroupVec<scalar_t>;
+            const scalar_t fx = t.fx, fy = t.fy, wx0 = 1 - fx, wy0 = 1 - fy;
+            const scalar_t w[4] = {wy0 * wx0, wy0 * fx, fy * wx0, fy * fx};
+            const int64_t at[4] = {t.base * kGroup, (t.base + 1) * kGroup, (t.base + W) * kGroup,
+                                   (t.base + W + 1) * kGroup};
+            const V gv = load_group(grad_row.data() + xi * kGroup);
+            V s[4];
+            for (int tap = 0; tap < 4; ++tap) {
+              const bool in = inside >> tap & 1;
+              if constexpr (kWantX) {
+                if (in) {
+                  scalar_t* d = sums.data() + at[tap];
+                  store_group(d, load_group(d) + w[tap] * gv);
+                }
+              }
+              if constexpr (kWantFlow) s[tap] = in ? load_group(image.data() + at[tap]) : V{};
+            }
+            if constexpr (kWantFlow) {
+              const V term_u = gv * (wy0 * (s[1] - s[0]) + fy * (s[3] - s[2]));
+              const V term_v = gv * (wx0 * (s[2] - s[0]) + fx * (s[3] - s[1]));
+              for (int64_t k = 0; k < channels; ++k) acc_u += term_u[k], acc_v += term_v[k];
+            }
+          }
+          if constexpr (kWantFlow) {
+            scalar_t* du = out_u + y * W + xi;
+            du[0] = acc_u * scalar_t((t.flags & kGradX) ? 1 : 0);
+            du[plane] = acc_v * scalar_t((t.flags & kGradY) ? 1 : 0);
+          }
+        }
+      }
+      if constexpr (kWantX) {
+        for (int64_t y = 0; y < H; ++y) {
+          ungroup_row(sums.data() + y * W * kGroup, channels, W,
+                      grad_x + (b * C + c_begin) * plane + y * W, plane);
+        }
       }
     }
   });
+  if (!kWantFlow || blocks == 1) return;
+  sum_block_partials(grad_flow, partial, B, H, W, blocks);
 }
 
-// warp_backward_kernel computing exactly the gradients asked for (at least one of them).
-template <typename scalar_t>
-void warp_backward(const scalar_t* grad, const scalar_t* x, const scalar_t* flow, scalar_t* grad_x,
-                   scalar_t* grad_flow, scalar_t* partial, int64_t B, int64_t C, int64_t H,
-                   int64_t W, bool border, bool need_x, bool need_flow) {
-  if (need_x && need_flow) {
-    warp_backward_kernel<scalar_t, true, true>(grad, x, flow, grad_x, grad_flow, partial, B, C, H,
-                                               W, border);
-  } else if (need_x) {
-    warp_backward_kernel<scalar_t, true, false>(grad, x, flow, grad_x, grad_flow, partial, B, C, H,
-                                                W, border);
+// The backward kernel of the layout asked for, computing exactly the gradients asked for (at
+// least one of them).
+template <typename scalar_t, bool kWantX, bool kWantFlow>
+void warp_backward_layout(bool grouped, const scalar_t* grad, const scalar_t* x,
+                          const scalar_t* flow, scalar_t* grad_x, scalar_t* grad_flow,
+                          scalar_t* partial, int64_t B, int64_t C, int64_t H, int64_t W,
+                          bool border) {
+  if (grouped) {
+    warp_backward_grouped_kernel<scalar_t, kWantX, kWantFlow>(grad, x, flow, grad_x, grad_flow,
+                                                              partial, B, C, H, W, border);
   } else {
-    warp_backward_kernel<scalar_t, false, true>(grad, x, flow, grad_x, grad_flow, partial, B, C, H,
-                                                W, border);
+    warp_backward_kernel<scalar_t, kWantX, kWantFlow>(grad, x, flow, grad_x, grad_flow, partial, B,
+                                                      C, H, W, border);
   }
 }
+
+template <typename scalar_t>
+void warp_backward(bool grouped, const scalar_t* grad, const scalar_t* x, const scalar_t* flow,
+                   scalar_t* grad_x, scalar_t* grad_flow, scalar_t* partial, int64_t B, int64_t C,
+                   int64_t H, int64_t W, bool border, bool need_x, bool need_flow) {
+  if (need_x && need_flow) {
+    warp_backward_layout<scalar_t, true, true>(grouped, grad, x, flow, grad_x, grad_flow, partial,
+                                               B, C, H, W, border);
+  } else if (need_x) {
+    warp_backward_layout<scalar_t, true, false>(grouped, grad, x, flow, grad_x, grad_flow, partial,
+                                                B, C, H, W, border);
+  } else {
+    warp_backward_layout<scalar_t, false, true>(grouped, grad, x, flow, grad_x, grad_flow, partial,
+                                                B, C, H, W, border);
+  }
+}
+
+// The forward kernel of the layout asked for.
+template <typename image_t>
+void warp_forward(bool grouped, const image_t* x, const at::opmath_type<image_t>* flow,
+                  image_t* out, int64_t B, int64_t C, int64_t H, int64_t W, bool border) {
+  if (grouped) {
+    warp_forward_grouped_kernel(x, flow, out, B, C, H, W, border);
+  } else {
+    warp_forward_kernel(x, flow, out, B, C, H, W, border);
+  }
+}
+
+#pragma GCC diagnostic pop

@@ -6,7 +6,8 @@
 
 namespace flowdepth_ops {
 
-// Channels per backward task. Fixed, so the grad_flow sum order never depends on the threads.
+// Channels per backward task, and per pixel group of the grouped kernels. Fixed, so the
+// grad_flow sum order never depends on the threads.
 constexpr int64_t kWarpChannelBlock = 8;
 
 }  // namespace flowdepth_ops
