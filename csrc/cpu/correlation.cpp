@@ -24,6 +24,10 @@
 #include <type_traits>
 #include <vector>
 
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>  // the non-temporal stores of write_cost_lanes
+#endif
+
 #include "common.h"
 #include "correlation_geometry.h"
 #include "isa.h"

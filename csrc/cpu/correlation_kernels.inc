@@ -16,6 +16,10 @@
 #include <type_traits>
 #include <vector>
 
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
+
 #include "common.h"
 #include "correlation_geometry.h"
 
@@ -61,6 +65,45 @@ inline void write_lanes(scalar_t* dst, const Vec<acc_t>& v, int64_t n) {
   acc_t lanes[Simd<acc_t>::lanes];
   store_lanes(lanes, v);
   for (int64_t k = 0; k < n; ++k) dst[k] = scalar_t(lanes[k]);
+}
+
+// write_lanes for a cost volume, which a kernel writes once and never reads back: a whole
+// vector of float32/float64 at a vector-aligned dst goes past the caches (a non-temporal store),
+// so each output line is not first read into the cache to be overwritten; measured faster at
+// every PWC-Net level, warm or cold, and for a consumer that reads the volume next
+// (benchmarks/README.md). A kernel that streams calls end_streaming() before its task returns.
+template <typename acc_t, typename scalar_t>
+inline void write_cost_lanes(scalar_t* dst, const Vec<acc_t>& v, int64_t n) {
+#if defined(__x86_64__) && defined(__GNUC__)
+  constexpr bool vector_float = std::is_same_v<scalar_t, float> && std::is_same_v<acc_t, float>;
+  constexpr bool vector_double = std::is_same_v<scalar_t, double> && std::is_same_v<acc_t, double>;
+  if constexpr (vector_float || vector_double) {
+    if (n == Simd<acc_t>::lanes && reinterpret_cast<uintptr_t>(dst) % kVectorBytes == 0) {
+      if constexpr (vector_float && kVectorBytes == 64) {
+        _mm512_stream_ps(dst, reinterpret_cast<const __m512&>(v));
+      } else if constexpr (vector_float && kVectorBytes == 32) {
+        _mm256_stream_ps(dst, reinterpret_cast<const __m256&>(v));
+      } else if constexpr (vector_float) {
+        _mm_stream_ps(dst, reinterpret_cast<const __m128&>(v));
+      } else if constexpr (kVectorBytes == 64) {
+        _mm512_stream_pd(dst, reinterpret_cast<const __m512d&>(v));
+      } else if constexpr (kVectorBytes == 32) {
+        _mm256_stream_pd(dst, reinterpret_cast<const __m256d&>(v));
+      } else {
+        _mm_stream_pd(dst, reinterpret_cast<const __m128d&>(v));
+      }
+      return;
+    }
+  }
+#endif
+  write_lanes<acc_t>(dst, v, n);
+}
+
+// Orders a task's non-temporal stores before whatever reads them next.
+inline void end_streaming() {
+#if defined(__x86_64__) && defined(__GNUC__)
+  _mm_sfence();
+#endif
 }
 
 // dst[0..n) = src[0..n) as acc_t and dst[n..size) = 0. When the types agree and n == size >= L
@@ -247,12 +290,13 @@ void correlation_forward_kernel(const scalar_t* f1, const scalar_t* f2, scalar_t
             Vec<acc_t> sums[G];
             rc.template columns<G>(q, i, j0, sums);
             for (int j = 0; j < G; ++j) {
-              write_lanes<acc_t>(dst + (j0 + j) * layout.displacement, sums[j] * scale, n);
+              write_cost_lanes<acc_t>(dst + (j0 + j) * layout.displacement, sums[j] * scale, n);
             }
           });
         }
       }
     }
+    end_streaming();
   });
 }
 
@@ -288,9 +332,10 @@ void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const 
             features.template columns<G>(q, i, j0, feature_sums);
             masks.template columns<G>(q, i, j0, mask_sums);
             for (int j = 0; j < G; ++j) {
-              write_lanes<acc_t>(out + at + (j0 + j) * out_layout.displacement,
-                                 feature_sums[j] * mask_sums[j] * scale, n);
+              write_cost_lanes<acc_t>(out + at + (j0 + j) * out_layout.displacement,
+                                      feature_sums[j] * mask_sums[j] * scale, n);
               if (feature_cost != nullptr) {
+                // Not streamed: the backward reads it back, best from the cache.
                 write_lanes<acc_t>(feature_cost + cost_at + (j0 + j) * cost_layout.displacement,
                                    feature_sums[j] * feature_scale, n);
               }
@@ -299,6 +344,7 @@ void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const 
         }
       }
     }
+    end_streaming();
   });
 }
 
