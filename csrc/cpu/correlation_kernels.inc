@@ -335,9 +335,9 @@ void dual_head_correlation_kernel(const scalar_t* f1, const scalar_t* m1, const 
               write_cost_lanes<acc_t>(out + at + (j0 + j) * out_layout.displacement,
                                       feature_sums[j] * mask_sums[j] * scale, n);
               if (feature_cost != nullptr) {
-                // Not streamed: the backward reads it back, best from the cache.
-                write_lanes<acc_t>(feature_cost + cost_at + (j0 + j) * cost_layout.displacement,
-                                   feature_sums[j] * feature_scale, n);
+                write_cost_lanes<acc_t>(
+                    feature_cost + cost_at + (j0 + j) * cost_layout.displacement,
+                    feature_sums[j] * feature_scale, n);
               }
             }
           });
