@@ -7,6 +7,9 @@ STAMP := $(VENV)/.flowdepth-installed
 EXTRAS ?= test,triton,tensorboard,viz
 # the test suite's worker processes: one per core of a 2-core CI machine
 TEST_WORKERS ?= 2
+# seconds: a hang guard per test, and when `make test` stops starting tests (see the test target)
+TEST_TIMEOUT ?= 1200
+TEST_SESSION_TIMEOUT ?= 2700
 
 .PHONY: install demo test test-fast bench asan-test package-check lint clean
 
@@ -30,9 +33,13 @@ test: $(STAMP)
 	# skipping every C++ test. TEST_WORKERS processes (pytest-xdist) share the test files, a file
 	# stays in one worker (its module fixtures are built once); each starts with one torch thread
 	# (OMP_NUM_THREADS; tests that need more threads set them), and idle OpenMP threads sleep
-	# (OMP_WAIT_POLICY) instead of spinning against the other worker's cores.
+	# (OMP_WAIT_POLICY) instead of spinning against the other worker's cores. A test still running
+	# after TEST_TIMEOUT seconds fails with its traceback (the longest takes about 7 minutes); no
+	# test starts after TEST_SESSION_TIMEOUT seconds, so that the failures and the slowest tests
+	# are printed before the CI limit of 90 minutes ends the run (the suite takes about 13).
 	FLOWDEPTH_REQUIRE_CPP=1 OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest \
-		tests benchmarks -q --benchmark-disable -n $(TEST_WORKERS) --dist loadfile --durations=15
+		tests benchmarks -q --benchmark-disable -n $(TEST_WORKERS) --dist loadfile --durations=15 \
+		--timeout=$(TEST_TIMEOUT) --session-timeout=$(TEST_SESSION_TIMEOUT)
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest tests -q -m "not slow"
