@@ -59,8 +59,15 @@ def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the demo trains
+    # The run's checkpoints take about 470 MB: removed when the profile ends.
+    with tempfile.TemporaryDirectory(prefix="profile_training_") as work:
+        profile_stages(args, Path(work))
+
+
+def profile_stages(args: argparse.Namespace, work: Path) -> None:
+    """Trains each stage for ``args.steps`` steps, then profiles as many; ``work`` holds the data
+    (unless ``args.data``) and the run."""
     height, width = (int(v) for v in args.size.lower().split("x"))
-    work = Path(tempfile.mkdtemp(prefix="profile_training_"))
     data = args.data or work / "data"
     if not data.is_dir() or not any(data.iterdir()):
         prepare_data(data, DEMO_DATA)
